@@ -1,0 +1,544 @@
+"""Procedural multi-room houses with 100+ distinguishable target objects.
+
+Layout: a row of rooms, a corridor, and a second row of rooms (``n_cols`` rooms per row,
+default 4, so 8 rooms and a corridor, ~18–24 m by ~11–14 m). Every room opens onto the
+corridor through a door; neighbouring rooms share a door with probability 1/2. Each room
+has its own wall colour and floor pattern, and every object its own look: a shape family
+(cabinet, lamp, chair, ...) × a main colour × a surface pattern (stripes, checks, dots, ...)
+with an accent colour, drawn without replacement so no two targets look alike.
+
+Objects stand along the walls facing into the room, 1.2 m apart, and on a 1.6 m grid in
+room interiors. A target is kept only if some traversable cell 0.6–1.5 m from it sees it at
+camera height; the others stay in the house as non-target clutter. The same seed gives the
+same house, byte for byte.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from PIL import Image
+
+from connav.config import HouseConfig, WorldConfig
+from connav.errors import ConnavError
+from connav.world.scene import Room, Scene, SceneObject
+
+GENERATOR_VERSION = 1
+
+COLOURS: dict[str, tuple[int, int, int]] = {
+    "red": (200, 30, 35),
+    "orange": (240, 130, 20),
+    "yellow": (240, 215, 40),
+    "lime": (150, 210, 40),
+    "green": (30, 140, 60),
+    "teal": (20, 150, 150),
+    "cyan": (60, 200, 230),
+    "blue": (30, 70, 200),
+    "navy": (20, 30, 90),
+    "purple": (120, 50, 170),
+    "magenta": (220, 40, 160),
+    "pink": (250, 160, 190),
+    "brown": (120, 70, 30),
+    "white": (240, 240, 235),
+    "grey": (128, 128, 128),
+    "black": (25, 25, 25),
+}
+PATTERNS = ("solid", "hstripes", "vstripes", "checker", "dots", "diagonal", "grid", "rings")
+ROOM_NAMES = (
+    "living room",
+    "kitchen",
+    "bedroom",
+    "bathroom",
+    "study",
+    "dining room",
+    "nursery",
+    "office",
+    "laundry",
+    "guest room",
+    "playroom",
+    "library",
+)
+WALL_COLOURS = (
+    (222, 206, 180),
+    (190, 210, 225),
+    (214, 196, 214),
+    (200, 222, 196),
+    (232, 222, 170),
+    (225, 190, 180),
+    (180, 200, 200),
+    (215, 215, 215),
+    (236, 210, 190),
+    (200, 190, 230),
+)
+_TEX_PX = 64
+_WALL_T_M = 0.1  # each room's own wall slab; shared walls are two slabs
+_DOOR_HEIGHT_M = 2.05
+
+
+def pattern_texture(
+    pattern: str, main: tuple[int, int, int], accent: tuple[int, int, int], size_px: int = _TEX_PX
+) -> np.ndarray:
+    """A tileable ``(size, size, 3)`` uint8 texture of ``pattern`` in two colours."""
+    yy, xx = np.mgrid[0:size_px, 0:size_px] / size_px
+    if pattern == "solid":
+        m = np.zeros_like(xx, dtype=bool)
+    elif pattern == "hstripes":
+        m = (yy * 4) % 1.0 < 0.5
+    elif pattern == "vstripes":
+        m = (xx * 4) % 1.0 < 0.5
+    elif pattern == "checker":
+        m = ((np.floor(xx * 2) + np.floor(yy * 2)) % 2) == 1
+    elif pattern == "dots":
+        m = np.hypot((xx * 2) % 1.0 - 0.5, (yy * 2) % 1.0 - 0.5) < 0.28
+    elif pattern == "diagonal":
+        m = ((xx + yy) * 3) % 1.0 < 0.5
+    elif pattern == "grid":
+        m = ((xx * 2) % 1.0 < 0.2) | ((yy * 2) % 1.0 < 0.2)
+    elif pattern == "rings":
+        m = (np.hypot(xx - 0.5, yy - 0.5) * 5) % 1.0 < 0.5
+    else:
+        raise ValueError(f"unknown pattern {pattern!r}")
+    out = np.empty((size_px, size_px, 3), dtype=np.uint8)
+    out[:] = main
+    out[m] = accent
+    return out
+
+
+def textured_part(
+    mesh: trimesh.Trimesh, transform: np.ndarray, texture: np.ndarray, tile_m: float
+) -> trimesh.Trimesh:
+    """``mesh`` in its local frame, UV-mapped tri-planarly (tile ``tile_m`` [m]), moved by
+    ``transform`` into the world. Vertices are unmerged so each face owns its UVs."""
+    local = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]  # (F, 3, 3)
+    normal = np.cross(local[:, 1] - local[:, 0], local[:, 2] - local[:, 0])
+    axis = np.argmax(np.abs(normal), axis=1)  # dominant axis of each face
+    # Project each face on the plane of the two other axes.
+    first = np.where(axis == 0, 1, 0)
+    second = np.where(axis == 2, 1, 2)
+    flat = local.reshape(-1, 3)
+    rows = np.arange(len(flat))
+    uv = np.stack(
+        [flat[rows, np.repeat(first, 3)], flat[rows, np.repeat(second, 3)]], axis=1
+    ) / tile_m
+    world = flat @ transform[:3, :3].T + transform[:3, 3]
+    faces = np.arange(len(flat)).reshape(-1, 3)
+    visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture))
+    return trimesh.Trimesh(world, faces, visual=visual, process=False)
+
+
+def _box(extents: tuple[float, float, float], centre: tuple[float, float, float]) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=extents, transform=trimesh.transformations.translation_matrix(centre))
+
+
+def _cyl(radius: float, height: float, z0: float, sections: int = 24) -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(
+        radius=radius,
+        height=height,
+        sections=sections,
+        transform=trimesh.transformations.translation_matrix((0, 0, z0 + height / 2)),
+    )
+
+
+def _sphere(radius: float, z: float) -> trimesh.Trimesh:
+    s = trimesh.creation.icosphere(subdivisions=2, radius=radius)
+    s.apply_translation((0, 0, z))
+    return s
+
+
+def _cone(radius: float, height: float, z0: float) -> trimesh.Trimesh:
+    c = trimesh.creation.cone(radius=radius, height=height, sections=24)
+    c.apply_translation((0, 0, z0))
+    return c
+
+
+# A shape family builds ``(main parts, accent parts, footprint depth [m])`` in the object's
+# frame (x forward = facing the room, z up, base at z = 0) from a random generator.
+PartsBuilder = Callable[[np.random.Generator], tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]]
+
+
+def _cabinet(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    w, d, h = r.uniform(0.45, 0.7), r.uniform(0.35, 0.5), r.uniform(0.6, 1.1)
+    body = _box((d, w, h), (0, 0, h / 2))
+    top = _box((d + 0.04, w + 0.04, 0.04), (0, 0, h + 0.02))
+    return [body], [top]
+
+
+def _table(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    w, d, h = r.uniform(0.5, 0.7), r.uniform(0.45, 0.6), r.uniform(0.45, 0.75)
+    top = _box((d, w, 0.06), (0, 0, h - 0.03))
+    legs = [
+        _box((0.05, 0.05, h - 0.06), (sx * (d / 2 - 0.05), sy * (w / 2 - 0.05), (h - 0.06) / 2))
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
+    return [top], legs
+
+
+def _chair(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    w, h = r.uniform(0.4, 0.55), r.uniform(0.4, 0.5)
+    seat = _box((w, w, 0.08), (0, 0, h))
+    back = _box((0.08, w, r.uniform(0.4, 0.6)), (-w / 2 + 0.04, 0, 0))
+    back.apply_translation((0, 0, h + back.extents[2] / 2 + 0.04))
+    legs = [
+        _box((0.05, 0.05, h - 0.04), (sx * (w / 2 - 0.04), sy * (w / 2 - 0.04), (h - 0.04) / 2))
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
+    return [seat, back], legs
+
+
+def _lamp(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    h = r.uniform(0.9, 1.3)
+    base = _cyl(0.16, 0.05, 0.0)
+    pole = _cyl(0.025, h - 0.3, 0.05, sections=8)
+    shade = _cyl(r.uniform(0.17, 0.24), 0.3, h - 0.3) if r.random() < 0.5 else _cone(0.26, 0.32, h - 0.32)
+    return [shade], [base, pole]
+
+
+def _vase(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad, h = r.uniform(0.12, 0.2), r.uniform(0.35, 0.6)
+    body = _cyl(rad, h, 0.0)
+    neck = _cyl(rad * 0.55, 0.12, h)
+    return [body], [neck]
+
+
+def _ball(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad = r.uniform(0.16, 0.26)
+    stand = _cyl(rad * 0.8, 0.25, 0.0)
+    return [_sphere(rad, 0.25 + rad * 0.95)], [stand]
+
+
+def _barrel(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad, h = r.uniform(0.2, 0.3), r.uniform(0.5, 0.9)
+    body = _cyl(rad, h, 0.0)
+    rim = _cyl(rad + 0.02, 0.05, h)
+    return [body], [rim]
+
+
+def _cone_stand(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad, h = r.uniform(0.18, 0.27), r.uniform(0.45, 0.7)
+    stand = _box((2 * rad + 0.05, 2 * rad + 0.05, 0.2), (0, 0, 0.1))
+    return [_cone(rad, h, 0.2)], [stand]
+
+
+def _stack(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    parts, z, s = [], 0.0, r.uniform(0.45, 0.6)
+    for _ in range(3):
+        h = r.uniform(0.18, 0.3)
+        parts.append(_box((s, s, h), (0, 0, z + h / 2)))
+        z += h
+        s *= 0.75
+    return parts[0::2], parts[1::2]
+
+
+def _plant(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad, h = r.uniform(0.14, 0.2), r.uniform(0.25, 0.4)
+    pot = _cyl(rad, h, 0.0)
+    foliage = _sphere(r.uniform(0.25, 0.33), h + 0.25)
+    return [pot], [foliage]
+
+
+def _armchair(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    w, d = r.uniform(0.6, 0.75), r.uniform(0.55, 0.65)
+    base = _box((d, w, 0.4), (0, 0, 0.2))
+    back = _box((0.15, w, 0.45), (-d / 2 + 0.075, 0, 0.625))
+    arms = [_box((d, 0.12, 0.22), (0, s * (w / 2 - 0.06), 0.51)) for s in (-1, 1)]
+    return [base, back], arms
+
+
+def _totem(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad, h = r.uniform(0.12, 0.18), r.uniform(0.6, 1.0)
+    body = trimesh.creation.capsule(height=h - 2 * rad, radius=rad, count=[16, 16])
+    body.apply_translation((0, 0, h / 2 + 0.05))
+    foot = _box((0.3, 0.3, 0.05), (0, 0, 0.025))
+    return [body], [foot]
+
+
+def _drum(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.Trimesh]]:
+    rad = r.uniform(0.2, 0.28)
+    body = _cyl(rad, r.uniform(0.3, 0.45), 0.0, sections=6)  # a hexagonal prism
+    top = _sphere(0.08, body.bounds[1][2] + 0.06)
+    return [body], [top]
+
+
+SHAPES: dict[str, PartsBuilder] = {
+    "cabinet": _cabinet,
+    "table": _table,
+    "chair": _chair,
+    "lamp": _lamp,
+    "vase": _vase,
+    "ball": _ball,
+    "barrel": _barrel,
+    "cone": _cone_stand,
+    "stack": _stack,
+    "plant": _plant,
+    "armchair": _armchair,
+    "totem": _totem,
+    "drum": _drum,
+}
+
+
+@dataclass(frozen=True)
+class _Slot:
+    x_m: float
+    y_m: float
+    yaw_rad: float  # the direction the object faces
+    against_wall: bool
+    room: str
+
+
+@dataclass(frozen=True)
+class _Door:
+    """An opening on the shared edge ``axis = coord`` spanning ``[lo, hi]``."""
+
+    axis: str  # "x" for an edge of constant x, "y" for constant y
+    coord: float
+    lo: float
+    hi: float
+
+
+def _solid(rgb: tuple[int, int, int]) -> np.ndarray:
+    return np.broadcast_to(np.asarray(rgb, dtype=np.uint8), (4, 4, 3)).copy()
+
+
+def _room_meshes(
+    room: Room,
+    doors: list[_Door],
+    wall_rgb: tuple[int, int, int],
+    floor_tex: np.ndarray,
+    cfg: HouseConfig,
+) -> dict[str, trimesh.Trimesh]:
+    """Floor slab and the four inner wall slabs of one room, cut for its doors."""
+    key = room.name.replace(" ", "_")
+    out: dict[str, trimesh.Trimesh] = {}
+    w, d = room.x_max - room.x_min, room.y_max - room.y_min
+    floor = _box((w, d, 0.02), (room.x_min + w / 2, room.y_min + d / 2, -0.01))
+    out[f"floor_{key}"] = textured_part(floor, np.eye(4), floor_tex, 0.6)
+    wall_tex = _solid(wall_rgb)
+    hgt, t = cfg.wall_height_m, _WALL_T_M
+    sides = [
+        ("s", "y", room.y_min, room.x_min, room.x_max, +1),
+        ("n", "y", room.y_max, room.x_min, room.x_max, -1),
+        ("w", "x", room.x_min, room.y_min, room.y_max, +1),
+        ("e", "x", room.x_max, room.y_min, room.y_max, -1),
+    ]
+    for tag, axis, coord, lo, hi, inward in sides:
+        openings = sorted(
+            (dr.lo, dr.hi) for dr in doors if dr.axis == axis and abs(dr.coord - coord) < 1e-6
+        )
+        cuts, start = [], lo
+        for a, b in openings:
+            if a > start:
+                cuts.append((start, a, 0.0, hgt))
+            cuts.append((a, b, _DOOR_HEIGHT_M, hgt))  # lintel over the door
+            start = b
+        if hi > start:
+            cuts.append((start, hi, 0.0, hgt))
+        for i, (a, b, z0, z1) in enumerate(cuts):
+            mid_n = coord + inward * t / 2
+            length, height = b - a, z1 - z0
+            if axis == "y":
+                box = _box((length, t, height), ((a + b) / 2, mid_n, (z0 + z1) / 2))
+            else:
+                box = _box((t, length, height), (mid_n, (a + b) / 2, (z0 + z1) / 2))
+            out[f"wall_{key}_{tag}{i}"] = textured_part(box, np.eye(4), wall_tex, 1.0)
+    return out
+
+
+def _wall_slots(room: Room, doors: list[_Door], cfg: HouseConfig, margin_m: float = 0.8) -> list[_Slot]:
+    slots: list[_Slot] = []
+    t = _WALL_T_M
+    # (axis of the edge, the edge's coordinate, the wall's inner face, span, facing yaw)
+    sides = [
+        ("y", room.y_min, room.y_min + t, room.x_min, room.x_max, math.pi / 2),
+        ("y", room.y_max, room.y_max - t, room.x_min, room.x_max, -math.pi / 2),
+        ("x", room.x_min, room.x_min + t, room.y_min, room.y_max, 0.0),
+        ("x", room.x_max, room.x_max - t, room.y_min, room.y_max, math.pi),
+    ]
+    for axis, edge, face, lo, hi, yaw in sides:
+        blocked = [
+            (dr.lo - 0.7, dr.hi + 0.7)
+            for dr in doors
+            if dr.axis == axis and abs(dr.coord - edge) < 1e-6
+        ]
+        n = int(math.floor((hi - lo - 2 * margin_m) / cfg.wall_slot_spacing_m)) + 1
+        if n <= 0:
+            continue
+        span = (n - 1) * cfg.wall_slot_spacing_m
+        start = lo + (hi - lo - span) / 2
+        for k in range(n):
+            s = start + k * cfg.wall_slot_spacing_m
+            if any(a <= s <= b for a, b in blocked):
+                continue
+            if axis == "y":
+                slots.append(_Slot(s, face, yaw, True, room.name))
+            else:
+                slots.append(_Slot(face, s, yaw, True, room.name))
+    return slots
+
+
+def _island_slots(room: Room, rng: np.random.Generator, spacing_m: float = 1.6) -> list[_Slot]:
+    inset = 1.7
+    x0, x1 = room.x_min + inset, room.x_max - inset
+    y0, y1 = room.y_min + inset, room.y_max - inset
+    if x1 < x0 or y1 < y0:
+        return []
+    nx = int(math.floor((x1 - x0) / spacing_m)) + 1
+    ny = int(math.floor((y1 - y0) / spacing_m)) + 1
+    xs = x0 + (x1 - x0 - (nx - 1) * spacing_m) / 2 + spacing_m * np.arange(nx)
+    ys = y0 + (y1 - y0 - (ny - 1) * spacing_m) / 2 + spacing_m * np.arange(ny)
+    return [
+        _Slot(float(x), float(y), float(rng.uniform(-math.pi, math.pi)), False, room.name)
+        for x in xs
+        for y in ys
+    ]
+
+
+def _layout(rng: np.random.Generator, cfg: HouseConfig) -> tuple[list[Room], list[_Door]]:
+    n_cols = int(rng.choice(cfg.n_cols_choices))
+    widths = np.round(rng.uniform(*cfg.room_width_m, size=n_cols), 1)
+    d_lo, d_hi = np.round(rng.uniform(*cfg.room_depth_m, size=2), 1)
+    corridor = round(float(rng.uniform(*cfg.corridor_width_m)), 1)
+    xs = np.concatenate([[0.0], np.cumsum(widths)])
+    y_c0, y_c1 = float(d_lo), float(d_lo + corridor)
+    y_top = float(y_c1 + d_hi)
+    names = list(rng.permutation(ROOM_NAMES))[: 2 * n_cols]
+    rooms: list[Room] = []
+    doors: list[_Door] = []
+    dw = cfg.door_width_m
+    for row, (ya, yb, edge) in enumerate([(0.0, y_c0, y_c0), (y_c1, y_top, y_c1)]):
+        for c in range(n_cols):
+            x0, x1 = float(xs[c]), float(xs[c + 1])
+            rooms.append(Room(str(names[row * n_cols + c]), x0, ya, x1, yb))
+            centre = float(np.round(rng.uniform(x0 + 0.9 + dw / 2, x1 - 0.9 - dw / 2), 1))
+            doors.append(_Door("y", edge, centre - dw / 2, centre + dw / 2))
+            if c > 0 and rng.random() < 0.5:
+                yc = float(np.round(rng.uniform(ya + 0.9 + dw / 2, yb - 0.9 - dw / 2), 1))
+                doors.append(_Door("x", x0, yc - dw / 2, yc + dw / 2))
+    rooms.append(Room("corridor", 0.0, y_c0, float(xs[-1]), y_c1))
+    return rooms, doors
+
+
+def _looks(rng: np.random.Generator, n: int) -> list[tuple[str, str, str, str]]:
+    """``n`` distinct (shape, main colour, pattern, accent colour) looks."""
+    combos = [(s, c, p) for s in SHAPES for c in COLOURS for p in PATTERNS]
+    order = rng.permutation(len(combos))
+    names = list(COLOURS)
+    out = []
+    for i in order[:n]:
+        s, c, p = combos[i]
+        accent = names[(names.index(c) + int(rng.integers(3, len(names) - 2))) % len(names)]
+        out.append((s, c, p, accent))
+    return out
+
+
+def _place_object(
+    oid: int, slot: _Slot, look: tuple[str, str, str, str], rng: np.random.Generator
+) -> tuple[SceneObject, dict[str, trimesh.Trimesh]]:
+    shape, colour, pattern, accent = look
+    main_parts, accent_parts = SHAPES[shape](rng)
+    local = np.concatenate([p.vertices for p in main_parts + accent_parts])
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    # Against a wall the object's back stands 5 cm off it; an island is centred on its slot.
+    back_off = 0.05 - lo[0] if slot.against_wall else -(lo[0] + hi[0]) / 2
+    c, s = math.cos(slot.yaw_rad), math.sin(slot.yaw_rad)
+    x = slot.x_m + c * back_off
+    y = slot.y_m + s * back_off
+    tf = trimesh.transformations.compose_matrix(angles=(0, 0, slot.yaw_rad), translate=(x, y, 0))
+    tile = float(rng.uniform(0.12, 0.2))
+    main_tex = pattern_texture(pattern, COLOURS[colour], COLOURS[accent])
+    accent_tex = _solid(COLOURS[accent])
+    meshes: dict[str, trimesh.Trimesh] = {}
+    for i, part in enumerate(main_parts):
+        meshes[f"obj{oid:04d}_m{i}"] = textured_part(part, tf, main_tex, tile)
+    for i, part in enumerate(accent_parts):
+        meshes[f"obj{oid:04d}_a{i}"] = textured_part(part, tf, accent_tex, tile)
+    world = np.concatenate([m.vertices for m in meshes.values()])
+    blo, bhi = world.min(axis=0), world.max(axis=0)
+    word = {"solid": "plain", "hstripes": "striped", "vstripes": "pinstriped", "checker": "checked",
+            "dots": "dotted", "diagonal": "diagonal-striped", "grid": "gridded", "rings": "ringed"}
+    obj = SceneObject(
+        id=oid,
+        name=f"{colour} {word[pattern]} {shape}",
+        category=shape,
+        x_m=float(x),
+        y_m=float(y),
+        z_m=0.0,
+        yaw_rad=float(slot.yaw_rad),
+        bbox_min=(float(blo[0]), float(blo[1]), float(blo[2])),
+        bbox_max=(float(bhi[0]), float(bhi[1]), float(bhi[2])),
+        is_target=True,
+        looks={"shape": shape, "colour": colour, "pattern": pattern, "accent": accent,
+               "room": slot.room, "against_wall": slot.against_wall},
+    )
+    return obj, meshes
+
+
+def generate_house(seed: int, config: WorldConfig | None = None) -> Scene:
+    """The house of ``seed``: rooms, doors, furniture and at least ``min_targets`` targets."""
+    from connav.world.navgrid import NavGrid
+    from connav.world.render import Renderer
+
+    cfg = config or WorldConfig()
+    hc = cfg.house
+    if seed < 0:
+        raise ConnavError(f"seed must be >= 0, got {seed}")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), GENERATOR_VERSION]))
+    for _attempt in range(5):
+        rooms, doors = _layout(rng, hc)
+        meshes: dict[str, trimesh.Trimesh] = {}
+        palette = rng.permutation(len(WALL_COLOURS))
+        floor_patterns = ("checker", "hstripes", "grid", "solid", "vstripes", "diagonal")
+        for i, room in enumerate(rooms):
+            wall = WALL_COLOURS[int(palette[i % len(palette)])]
+            base = tuple(int(v) for v in rng.integers(90, 200, size=3))
+            other = tuple(int(min(255, v + 35)) for v in base)
+            ftex = pattern_texture(floor_patterns[i % len(floor_patterns)], base, other)  # type: ignore[arg-type]
+            meshes.update(_room_meshes(room, doors, wall, ftex, hc))
+        x_max = max(r.x_max for r in rooms)
+        y_max = max(r.y_max for r in rooms)
+        ceiling = _box((x_max, y_max, 0.02), (x_max / 2, y_max / 2, hc.wall_height_m + 0.01))
+        meshes["ceiling"] = textured_part(ceiling, np.eye(4), _solid((235, 235, 230)), 1.0)
+
+        slots: list[_Slot] = []
+        for room in rooms:
+            if room.name == "corridor":
+                continue
+            slots.extend(_wall_slots(room, doors, hc))
+            slots.extend(_island_slots(room, rng))
+        corridor = rooms[-1]
+        slots.extend(s for s in _wall_slots(corridor, doors, hc) if s.yaw_rad == -math.pi / 2)
+        looks = _looks(rng, len(slots))
+        objects: list[SceneObject] = []
+        for oid, (slot, look) in enumerate(zip(slots, looks)):
+            obj, parts = _place_object(oid, slot, look, rng)
+            objects.append(obj)
+            meshes.update(parts)
+        scene = Scene(
+            meshes=meshes,
+            objects=objects,
+            rooms=rooms,
+            metadata={"generator": "connav.world.houses", "generator_version": GENERATOR_VERSION,
+                      "seed": int(seed), "wall_height_m": hc.wall_height_m},
+        )
+        nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
+        visible = nav.visible_objects(Renderer(scene), objects, cfg.camera.height_m)
+        scene.objects = [
+            o if visible[i] else _non_target(o) for i, o in enumerate(scene.objects)
+        ]
+        if len(scene.targets) >= hc.min_targets:
+            return scene
+    raise ConnavError(
+        f"seed {seed}: could not place {hc.min_targets} visible targets in 5 layouts"
+    )
+
+
+def _non_target(o: SceneObject) -> SceneObject:
+    return SceneObject(
+        o.id, o.name, o.category, o.x_m, o.y_m, o.z_m, o.yaw_rad, o.bbox_min, o.bbox_max,
+        is_target=False, looks=o.looks,
+    )
