@@ -123,10 +123,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConnavError(f"config field '{where}' needs {len(args)} values, got {value!r}")
         return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        members = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _coerce(value, args[0], where)
+        return _coerce(value, members[0], where)
     if tp is bool:
         if not isinstance(value, bool):
             raise ConnavError(f"config field '{where}' must be true or false, got {value!r}")
@@ -138,9 +138,13 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConnavError(f"config field '{where}' must be a number, got {value!r}")
-        if not math.isfinite(float(value)):
+        try:
+            f = float(value)
+        except OverflowError as exc:
+            raise ConnavError(f"config field '{where}' is too large") from exc
+        if not math.isfinite(f):
             raise ConnavError(f"config field '{where}' must be finite, got {value!r}")
-        return float(value)
+        return f
     if tp is str:
         if not isinstance(value, str):
             raise ConnavError(f"config field '{where}' must be a string, got {value!r}")
@@ -166,9 +170,12 @@ def load_config(cls: type[T], path: str | Path) -> T:
     if not p.is_file():
         raise ConnavError(f"config file not found: {p}")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as exc:
+        raise ConnavError(f"config file {p} is not UTF-8 text") from exc
     except yaml.YAMLError as exc:
-        raise ConnavError(f"config file {p} is not valid YAML: {exc}") from exc
+        one_line = " ".join(str(exc).split())
+        raise ConnavError(f"config file {p} is not valid YAML: {one_line}") from exc
     if not isinstance(data, dict):
         raise ConnavError(f"config file {p} must hold a mapping at the top level")
     return from_dict(cls, data)

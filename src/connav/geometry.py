@@ -105,8 +105,12 @@ class GridSpec:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution_m) and self.resolution_m > 0):
             raise ValueError(f"GridSpec.resolution_m must be > 0, got {self.resolution_m!r}")
-        if not (isinstance(self.rows, int | np.integer) and isinstance(self.cols, int | np.integer)):
-            raise ValueError(f"GridSpec rows and cols must be integers, got {(self.rows, self.cols)}")
+        if not (
+            isinstance(self.rows, int | np.integer) and isinstance(self.cols, int | np.integer)
+        ):
+            raise ValueError(
+                f"GridSpec rows and cols must be integers, got {(self.rows, self.cols)}"
+            )
         if self.rows <= 0 or self.cols <= 0:
             raise ValueError(f"GridSpec shape must be positive, got {(self.rows, self.cols)}")
         if not (math.isfinite(self.origin_x_m) and math.isfinite(self.origin_y_m)):
@@ -159,7 +163,9 @@ class GridSpec:
 
     def in_bounds(self, cells_rc: ArrayLike) -> BoolArray:
         c = np.asarray(cells_rc)
-        return (c[..., 0] >= 0) & (c[..., 0] < self.rows) & (c[..., 1] >= 0) & (c[..., 1] < self.cols)
+        return (
+            (c[..., 0] >= 0) & (c[..., 0] < self.rows) & (c[..., 1] >= 0) & (c[..., 1] < self.cols)
+        )
 
     def cell_centres(self) -> tuple[FloatArray, FloatArray]:
         """Two ``(rows, cols)`` arrays with the x and y of every cell centre [m]."""
@@ -202,9 +208,7 @@ def fov_stencil(
     return offsets[order]
 
 
-def fov_mask(
-    grid: GridSpec, pose: SE2, radius_m: float, half_angle_rad: float
-) -> BoolArray:
+def fov_mask(grid: GridSpec, pose: SE2, radius_m: float, half_angle_rad: float) -> BoolArray:
     """Boolean ``grid.shape`` mask of the cells whose centres a view at ``pose`` covers
     (within ``radius_m`` and ``±half_angle_rad`` of its heading; no occlusion), plus the
     cell the pose stands in."""

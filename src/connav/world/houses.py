@@ -121,17 +121,22 @@ def textured_part(
     second = np.where(axis == 2, 1, 2)
     flat = local.reshape(-1, 3)
     rows = np.arange(len(flat))
-    uv = np.stack(
-        [flat[rows, np.repeat(first, 3)], flat[rows, np.repeat(second, 3)]], axis=1
-    ) / tile_m
+    uv = (
+        np.stack([flat[rows, np.repeat(first, 3)], flat[rows, np.repeat(second, 3)]], axis=1)
+        / tile_m
+    )
     world = flat @ transform[:3, :3].T + transform[:3, 3]
     faces = np.arange(len(flat)).reshape(-1, 3)
     visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture))
     return trimesh.Trimesh(world, faces, visual=visual, process=False)
 
 
-def _box(extents: tuple[float, float, float], centre: tuple[float, float, float]) -> trimesh.Trimesh:
-    return trimesh.creation.box(extents=extents, transform=trimesh.transformations.translation_matrix(centre))
+def _box(
+    extents: tuple[float, float, float], centre: tuple[float, float, float]
+) -> trimesh.Trimesh:
+    return trimesh.creation.box(
+        extents=extents, transform=trimesh.transformations.translation_matrix(centre)
+    )
 
 
 def _cyl(radius: float, height: float, z0: float, sections: int = 24) -> trimesh.Trimesh:
@@ -195,7 +200,11 @@ def _lamp(r: np.random.Generator) -> tuple[list[trimesh.Trimesh], list[trimesh.T
     h = r.uniform(0.9, 1.3)
     base = _cyl(0.16, 0.05, 0.0)
     pole = _cyl(0.025, h - 0.3, 0.05, sections=8)
-    shade = _cyl(r.uniform(0.17, 0.24), 0.3, h - 0.3) if r.random() < 0.5 else _cone(0.26, 0.32, h - 0.32)
+    shade = (
+        _cyl(r.uniform(0.17, 0.24), 0.3, h - 0.3)
+        if r.random() < 0.5
+        else _cone(0.26, 0.32, h - 0.32)
+    )
     return [shade], [base, pole]
 
 
@@ -312,14 +321,19 @@ def _room_meshes(
     floor_tex: np.ndarray,
     cfg: HouseConfig,
 ) -> dict[str, trimesh.Trimesh]:
-    """Floor slab and the four inner wall slabs of one room, cut for its doors."""
+    """Floor slab and the four inner wall slabs of one room, cut for its doors.
+
+    The floor stops at the walls' inner faces (door thresholds fill the openings), so no floor
+    face lies under a wall's bottom face: the navigation grid's downward rays would otherwise
+    tie between the two.
+    """
     key = room.name.replace(" ", "_")
     out: dict[str, trimesh.Trimesh] = {}
-    w, d = room.x_max - room.x_min, room.y_max - room.y_min
-    floor = _box((w, d, 0.02), (room.x_min + w / 2, room.y_min + d / 2, -0.01))
+    hgt, t = cfg.wall_height_m, _WALL_T_M
+    w, d = room.x_max - room.x_min - 2 * t, room.y_max - room.y_min - 2 * t
+    floor = _box((w, d, 0.02), (room.x_min + t + w / 2, room.y_min + t + d / 2, -0.01))
     out[f"floor_{key}"] = textured_part(floor, np.eye(4), floor_tex, 0.6)
     wall_tex = _solid(wall_rgb)
-    hgt, t = cfg.wall_height_m, _WALL_T_M
     sides = [
         ("s", "y", room.y_min, room.x_min, room.x_max, +1),
         ("n", "y", room.y_max, room.x_min, room.x_max, -1),
@@ -328,7 +342,12 @@ def _room_meshes(
     ]
     for tag, axis, coord, lo, hi, inward in sides:
         openings = sorted(
-            (dr.lo, dr.hi) for dr in doors if dr.axis == axis and abs(dr.coord - coord) < 1e-6
+            (dr.lo, dr.hi)
+            for dr in doors
+            if dr.axis == axis
+            and abs(dr.coord - coord) < 1e-6
+            and dr.lo >= lo - 1e-6
+            and dr.hi <= hi + 1e-6  # only this room's doors, not others on the same line
         )
         cuts, start = [], lo
         for a, b in openings:
@@ -346,10 +365,19 @@ def _room_meshes(
             else:
                 box = _box((t, length, height), (mid_n, (a + b) / 2, (z0 + z1) / 2))
             out[f"wall_{key}_{tag}{i}"] = textured_part(box, np.eye(4), wall_tex, 1.0)
+        for i, (a, b) in enumerate(openings):  # this room's half of the door's threshold
+            mid_n = coord + inward * t / 2
+            if axis == "y":
+                sill = _box((b - a, t, 0.02), ((a + b) / 2, mid_n, -0.01))
+            else:
+                sill = _box((t, b - a, 0.02), (mid_n, (a + b) / 2, -0.01))
+            out[f"floor_{key}_door_{tag}{i}"] = textured_part(sill, np.eye(4), floor_tex, 0.6)
     return out
 
 
-def _wall_slots(room: Room, doors: list[_Door], cfg: HouseConfig, margin_m: float = 0.8) -> list[_Slot]:
+def _wall_slots(
+    room: Room, doors: list[_Door], cfg: HouseConfig, margin_m: float = 0.8
+) -> list[_Slot]:
     slots: list[_Slot] = []
     t = _WALL_T_M
     # (axis of the edge, the edge's coordinate, the wall's inner face, span, facing yaw)
@@ -448,7 +476,11 @@ def _place_object(
     c, s = math.cos(slot.yaw_rad), math.sin(slot.yaw_rad)
     x = slot.x_m + c * back_off
     y = slot.y_m + s * back_off
-    tf = trimesh.transformations.compose_matrix(angles=(0, 0, slot.yaw_rad), translate=(x, y, 0))
+    # 1 mm above the floor: a bottom face flush with the floor's top would tie for the
+    # navigation grid's downward rays.
+    tf = trimesh.transformations.compose_matrix(
+        angles=(0, 0, slot.yaw_rad), translate=(x, y, 0.001)
+    )
     tile = float(rng.uniform(0.12, 0.2))
     main_tex = pattern_texture(pattern, COLOURS[colour], COLOURS[accent])
     accent_tex = _solid(COLOURS[accent])
@@ -459,8 +491,16 @@ def _place_object(
         meshes[f"obj{oid:04d}_a{i}"] = textured_part(part, tf, accent_tex, tile)
     world = np.concatenate([m.vertices for m in meshes.values()])
     blo, bhi = world.min(axis=0), world.max(axis=0)
-    word = {"solid": "plain", "hstripes": "striped", "vstripes": "pinstriped", "checker": "checked",
-            "dots": "dotted", "diagonal": "diagonal-striped", "grid": "gridded", "rings": "ringed"}
+    word = {
+        "solid": "plain",
+        "hstripes": "striped",
+        "vstripes": "pinstriped",
+        "checker": "checked",
+        "dots": "dotted",
+        "diagonal": "diagonal-striped",
+        "grid": "gridded",
+        "rings": "ringed",
+    }
     obj = SceneObject(
         id=oid,
         name=f"{colour} {word[pattern]} {shape}",
@@ -472,8 +512,14 @@ def _place_object(
         bbox_min=(float(blo[0]), float(blo[1]), float(blo[2])),
         bbox_max=(float(bhi[0]), float(bhi[1]), float(bhi[2])),
         is_target=True,
-        looks={"shape": shape, "colour": colour, "pattern": pattern, "accent": accent,
-               "room": slot.room, "against_wall": slot.against_wall},
+        looks={
+            "shape": shape,
+            "colour": colour,
+            "pattern": pattern,
+            "accent": accent,
+            "room": slot.room,
+            "against_wall": slot.against_wall,
+        },
     )
     return obj, meshes
 
@@ -522,23 +568,32 @@ def generate_house(seed: int, config: WorldConfig | None = None) -> Scene:
             meshes=meshes,
             objects=objects,
             rooms=rooms,
-            metadata={"generator": "connav.world.houses", "generator_version": GENERATOR_VERSION,
-                      "seed": int(seed), "wall_height_m": hc.wall_height_m},
+            metadata={
+                "generator": "connav.world.houses",
+                "generator_version": GENERATOR_VERSION,
+                "seed": int(seed),
+                "wall_height_m": hc.wall_height_m,
+            },
         )
         nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
         visible = nav.visible_objects(Renderer(scene), objects, cfg.camera.height_m)
-        scene.objects = [
-            o if visible[i] else _non_target(o) for i, o in enumerate(scene.objects)
-        ]
+        scene.objects = [o if visible[i] else _non_target(o) for i, o in enumerate(scene.objects)]
         if len(scene.targets) >= hc.min_targets:
             return scene
-    raise ConnavError(
-        f"seed {seed}: could not place {hc.min_targets} visible targets in 5 layouts"
-    )
+    raise ConnavError(f"seed {seed}: could not place {hc.min_targets} visible targets in 5 layouts")
 
 
 def _non_target(o: SceneObject) -> SceneObject:
     return SceneObject(
-        o.id, o.name, o.category, o.x_m, o.y_m, o.z_m, o.yaw_rad, o.bbox_min, o.bbox_max,
-        is_target=False, looks=o.looks,
+        o.id,
+        o.name,
+        o.category,
+        o.x_m,
+        o.y_m,
+        o.z_m,
+        o.yaw_rad,
+        o.bbox_min,
+        o.bbox_max,
+        is_target=False,
+        looks=o.looks,
     )

@@ -228,14 +228,23 @@ class NavGrid:
         xy = self.grid.cell_to_world(cell[None])[0]
         return SE2(float(xy[0]), float(xy[1]), float(rng.uniform(-math.pi, math.pi)))
 
-    def check_pose(self, pose: SE2) -> None:
-        """Raise a clear error unless ``pose`` stands on a traversable cell."""
+    def check_inside(self, pose: SE2) -> None:
+        """Raise a clear error unless ``pose`` stands on free floor inside the house."""
         lo_x, hi_x, lo_y, hi_y = self.grid.extent_m
-        if not (lo_x <= pose.x_m < hi_x and lo_y <= pose.y_m < hi_y):
+        cell = self.grid.world_to_cell(pose.xy[None])[0]
+        if not (lo_x <= pose.x_m < hi_x and lo_y <= pose.y_m < hi_y) or (
+            not self.free_floor[cell[0], cell[1]] and not self.obstacle[cell[0], cell[1]]
+        ):
             raise ConnavError(
                 f"pose ({pose.x_m:.2f}, {pose.y_m:.2f}) is outside the house "
                 f"(x {lo_x:.1f}..{hi_x:.1f}, y {lo_y:.1f}..{hi_y:.1f} m)"
             )
+        if not self.free_floor[cell[0], cell[1]]:
+            raise ConnavError(f"pose ({pose.x_m:.2f}, {pose.y_m:.2f}) is inside a wall or object")
+
+    def check_pose(self, pose: SE2) -> None:
+        """Raise a clear error unless ``pose`` stands on a traversable cell."""
+        self.check_inside(pose)
         if not self.is_traversable(pose.xy[None])[0]:
             raise ConnavError(
                 f"pose ({pose.x_m:.2f}, {pose.y_m:.2f}) is not on free floor "
@@ -258,7 +267,7 @@ class NavGrid:
         gx, gy = self.grid.cell_centres()
         tx, ty = gx[self.traversable], gy[self.traversable]
         origins, dirs, owner = [], [], []
-        for i, o in enumerate(objects):
+        for o in objects:
             c = o.centre
             d = np.hypot(tx - c[0], ty - c[1])
             near = np.nonzero((d >= min_range_m) & (d <= max_range_m))[0]

@@ -19,13 +19,13 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 from connav.config import CameraConfig
-from connav.geometry import SE2
+from connav.geometry import SE2, GridSpec
 from connav.world.scene import Scene
 
 _MAX_TEXTURE_PX = 1024
 _LIGHT_DIR = np.array([0.35, 0.55, 0.76])  # towards the light, roughly from above
 _LIGHT_DIR = _LIGHT_DIR / np.linalg.norm(_LIGHT_DIR)
-_AMBIENT, _DIFFUSE, _HEADLIGHT = 0.45, 0.30, 0.35
+_AMBIENT, _DIFFUSE, _HEADLIGHT = 0.55, 0.35, 0.35
 
 
 @dataclass(frozen=True)
@@ -185,6 +185,28 @@ class Renderer:
         dist = np.where(face >= 0, r["tfar"], np.inf).astype(np.float32)
         return Hits(face, dist, np.asarray(r["u"]), np.asarray(r["v"]))
 
+    def cast_past(self, origins: np.ndarray, directions: np.ndarray, object_id: int) -> Hits:
+        """First hits that do not belong to ``object_id``: rays that meet it go on through."""
+        d = np.asarray(directions, dtype=np.float32)
+        here = np.array(origins, dtype=np.float32)  # where each ray starts its next leg
+        hits = self.cast(here, d)
+        face, dist, u, v = hits.face.copy(), hits.distance_m.copy(), hits.u.copy(), hits.v.copy()
+        travelled = np.zeros(len(face), dtype=np.float32)
+        for _ in range(16):  # an object is crossed by a few surfaces at most
+            again = np.nonzero((face >= 0) & (self.face_object[np.maximum(face, 0)] == object_id))[
+                0
+            ]
+            if len(again) == 0:
+                break
+            step = dist[again] + 1e-4
+            travelled[again] += step
+            here[again] += d[again] * step[:, None]
+            h = self.cast(here[again], d[again])
+            face[again], u[again], v[again] = h.face, h.u, h.v
+            dist[again] = h.distance_m
+        total = np.where(face >= 0, dist + travelled, np.inf).astype(np.float32)
+        return Hits(face, total, u, v)
+
     def shade(self, hits: Hits, directions: np.ndarray) -> np.ndarray:
         """Colours ``(N, 3)`` uint8 of the hits; misses are black."""
         hit = hits.hit
@@ -270,10 +292,19 @@ class Renderer:
         width_px: int,
         height_px: int,
         hfov_deg: float,
+        hide_object: int | None = None,
     ) -> View:
-        """A free camera at ``eye`` [m] (world, z-up) with the given yaw and pitch."""
+        """A free camera at ``eye`` [m] (world, z-up) with the given yaw and pitch.
+
+        ``hide_object`` renders the scene as if that object were not there (the control
+        that tells whether an image is recognised by its object or by its surroundings).
+        """
         origins, dirs = self.look_rays(eye, yaw_rad, pitch_rad, width_px, height_px, hfov_deg)
-        hits = self.cast(origins, dirs)
+        hits = (
+            self.cast(origins, dirs)
+            if hide_object is None
+            else self.cast_past(origins, dirs, hide_object)
+        )
         rgb = self.shade(hits, dirs).reshape(height_px, width_px, 3)
         # z-depth: the ray length times the cosine to the optical axis (the local x).
         axis_cos = self._local_rays(width_px, height_px, hfov_deg)[:, 0]
@@ -284,6 +315,16 @@ class Renderer:
             depth_m=z.reshape(height_px, width_px),
             object_id=obj.astype(np.int32).reshape(height_px, width_px),
         )
+
+
+def topdown(renderer: Renderer, grid: GridSpec, eye_z_m: float) -> np.ndarray:
+    """An orthographic bird's-eye RGB image ``(rows, cols, 3)`` of ``grid``, row 0 = lowest y,
+    cast straight down from ``eye_z_m`` (below the ceiling)."""
+    gx, gy = grid.cell_centres()
+    origins = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, eye_z_m)], axis=1)
+    dirs = np.tile(np.array([0.0, 0.0, -1.0], dtype=np.float32), (gx.size, 1))
+    hits = renderer.cast(origins, dirs)
+    return renderer.shade(hits, dirs).reshape(grid.rows, grid.cols, 3)
 
 
 def pinhole_directions(width_px: int, height_px: int, hfov_deg: float) -> np.ndarray:

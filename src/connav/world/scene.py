@@ -64,6 +64,14 @@ class SceneObject:
 
     @staticmethod
     def from_json(d: dict[str, Any], where: str) -> SceneObject:
+        for key in ("id",):
+            if isinstance(d.get(key), bool) or not isinstance(d.get(key), int):
+                raise ConnavError(f"{where}: object id must be an integer, got {d.get(key)!r}")
+        if not isinstance(d.get("is_target", True), bool):
+            raise ConnavError(
+                f"{where}: object {d['id']}: is_target must be true or false, "
+                f"got {d.get('is_target')!r}"
+            )
         try:
             obj = SceneObject(
                 id=int(d["id"]),
@@ -159,6 +167,8 @@ class Scene:
     def save(self, out_dir: str | Path) -> None:
         """Write ``scene.glb`` and ``scene.json``; both appear together or not at all."""
         out = Path(out_dir)
+        if out.exists() and not out.is_dir():
+            raise ConnavError(f"cannot write a scene into {out}: it is a file, not a folder")
         out.mkdir(parents=True, exist_ok=True)
         glb = export_glb(self.meshes)
         meta = {
@@ -319,10 +329,11 @@ def load_meshes(path: Path, up_axis: str = "z", unit_m: float = 1.0) -> dict[str
     nodes = list(loaded.graph.nodes_geometry)
     uses: dict[str, int] = {}
     for node in nodes:
-        name = loaded.graph[node][1]
+        name = str(loaded.graph[node][1])
         uses[name] = uses.get(name, 0) + 1
     for node in nodes:
-        node_tf, geom_name = loaded.graph[node]
+        node_tf, geom_key = loaded.graph[node]
+        geom_name = str(geom_key)
         geom = loaded.geometry[geom_name]
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue

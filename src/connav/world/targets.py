@@ -46,9 +46,7 @@ def _eye(obj: SceneObject, bearing_rad: float, cfg: TargetImageConfig) -> CloseU
     return CloseUp(obj.id, float(wrap_angle(bearing_rad)), (ex, ey, ez), yaw, pitch)
 
 
-def feasible(
-    view: CloseUp, obj: SceneObject, nav: NavGrid, renderer: Renderer
-) -> bool:
+def feasible(view: CloseUp, obj: SceneObject, nav: NavGrid, renderer: Renderer) -> bool:
     """The eye stands on free floor and sees the object's centre unoccluded."""
     eye = np.array(view.eye)
     cell = nav.grid.world_to_cell(eye[None, :2])[0]
@@ -88,7 +86,9 @@ def target_viewpoint(
     offsets = rng.uniform(-spread, spread, size=24)
     # Fall back to any bearing when the favoured arc is blocked (an island, a corner).
     fallback = rng.permutation(np.linspace(-math.pi, math.pi, 36, endpoint=False))
-    view = _first_feasible(obj, np.concatenate([obj.yaw_rad + offsets, fallback]), nav, renderer, cfg)
+    view = _first_feasible(
+        obj, np.concatenate([obj.yaw_rad + offsets, fallback]), nav, renderer, cfg
+    )
     if view is None:
         raise ConnavError(f"object {obj.id} ({obj.name}) has no clear close-up viewpoint")
     return view
@@ -112,12 +112,21 @@ def viewpoint_round(
 
 
 def render_closeup(
-    renderer: Renderer, view: CloseUp, cfg: TargetImageConfig | None = None
+    renderer: Renderer,
+    view: CloseUp,
+    cfg: TargetImageConfig | None = None,
+    hide_object: bool = False,
 ) -> np.ndarray:
-    """The ``(H, W, 3)`` uint8 image seen from ``view``."""
+    """The ``(H, W, 3)`` uint8 image seen from ``view`` (without its object if ``hide_object``)."""
     cfg = cfg or TargetImageConfig()
     return renderer.render_look(
-        np.array(view.eye), view.yaw_rad, view.pitch_rad, cfg.width_px, cfg.height_px, cfg.hfov_deg
+        np.array(view.eye),
+        view.yaw_rad,
+        view.pitch_rad,
+        cfg.width_px,
+        cfg.height_px,
+        cfg.hfov_deg,
+        hide_object=view.object_id if hide_object else None,
     ).rgb
 
 

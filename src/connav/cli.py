@@ -1,0 +1,252 @@
+"""The ``connav`` command.
+
+Bad input gives one line ``error: ...`` on stderr and exit status 1; nothing half-written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import numpy as np
+import typer
+
+from connav.errors import ConnavError
+from connav.geometry import SE2
+
+if TYPE_CHECKING:
+    from connav.config import WorldConfig
+    from connav.world.navgrid import NavGrid
+    from connav.world.render import Renderer
+    from connav.world.scene import Scene
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False
+)
+scene_app = typer.Typer(no_args_is_help=True, help="Generate, import, render and draw scenes.")
+app.add_typer(scene_app, name="scene")
+
+
+def parse_pose(text: str) -> SE2:
+    """``X,Y,YAW`` in metres and radians; ``YAW`` may end in ``deg``."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise ConnavError(f"pose must be X,Y,YAW (metres, radians or e.g. 90deg), got {text!r}")
+    try:
+        x, y = float(parts[0]), float(parts[1])
+        yaw_txt = parts[2].lower()
+        yaw = math.radians(float(yaw_txt[:-3])) if yaw_txt.endswith("deg") else float(yaw_txt)
+    except ValueError as exc:
+        raise ConnavError(f"pose must be X,Y,YAW with numbers, got {text!r}") from exc
+    if not all(math.isfinite(v) for v in (x, y, yaw)):
+        raise ConnavError(f"pose must be finite, got {text!r}")
+    return SE2(x, y, yaw)
+
+
+def _fail(exc: Exception) -> None:
+    typer.echo(f"error: {exc}", err=True)
+    raise typer.Exit(code=1)
+
+
+@scene_app.command("generate")
+def scene_generate(
+    seed: Annotated[int, typer.Option(help="House seed; the same seed gives the same files.")],
+    out: Annotated[Path, typer.Option(help="Output folder for scene.glb + scene.json.")],
+) -> None:
+    """Write a procedural multi-room house with 100+ target objects."""
+    from connav.world.houses import generate_house
+
+    try:
+        t0 = time.perf_counter()
+        scene = generate_house(seed)
+        scene.save(out)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(
+        f"wrote {out}/scene.glb + scene.json: {len(scene.rooms)} rooms, "
+        f"{len(scene.targets)} targets ({time.perf_counter() - t0:.2f} s)"
+    )
+
+
+@scene_app.command("import")
+def scene_import(
+    mesh: Annotated[Path, typer.Argument(help="A .glb, .gltf, .obj or .ply mesh.")],
+    objects: Annotated[Path, typer.Option(help="Objects JSON (up_axis, unit_m, objects).")],
+    out: Annotated[Path, typer.Option(help="Output scene folder.")],
+) -> None:
+    """Import an external mesh (e.g. an HM3D house you own) with its objects."""
+    from connav.world.scene import Scene
+
+    try:
+        scene = Scene.import_mesh(mesh, objects)
+        scene.save(out)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {out}: {len(scene.meshes)} meshes, {len(scene.objects)} objects")
+
+
+def _load_world(scene_dir: Path) -> tuple[WorldConfig, Scene, Renderer, NavGrid]:
+    from connav.config import WorldConfig
+    from connav.world.navgrid import NavGrid
+    from connav.world.render import Renderer
+    from connav.world.scene import Scene
+
+    cfg = WorldConfig()
+    scene = Scene.load(scene_dir)
+    renderer = Renderer(scene)
+    nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
+    return cfg, scene, renderer, nav
+
+
+@scene_app.command("render")
+def scene_render(
+    scene_dir: Annotated[Path, typer.Argument(help="Scene folder.")],
+    pose: Annotated[str, typer.Option(help="X,Y,YAW in the world frame [m, rad or 90deg].")],
+    out: Annotated[Path, typer.Option(help="Output PNG.")],
+    width: Annotated[int, typer.Option(help="Image width [px].")] = 128,
+    height: Annotated[int, typer.Option(help="Image height [px].")] = 128,
+    depth_out: Annotated[
+        Path | None, typer.Option(help="Also write depth [mm] as 16-bit PNG.")
+    ] = None,
+) -> None:
+    """Render the robot camera's RGB-D view at a pose."""
+    import dataclasses
+
+    from connav.fileio import atomic_write_many, png_bytes
+
+    try:
+        p = parse_pose(pose)
+        if width <= 0 or height <= 0 or width > 4096 or height > 4096:
+            raise ConnavError(f"image size must be 1..4096 px, got {width}x{height}")
+        cfg, _, renderer, nav = _load_world(scene_dir)
+        nav.check_inside(p)
+        cam = dataclasses.replace(cfg.camera, width_px=width, height_px=height)
+        view = renderer.render(p, cam)
+        files = {out: png_bytes(view.rgb)}
+        if depth_out is not None:
+            mm = np.clip(view.depth_m * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
+            files[depth_out] = png_bytes(mm)
+        for path in files:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_many(files)  # both images, or neither
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {out}")
+
+
+@scene_app.command("show")
+def scene_show(
+    scene_dir: Annotated[Path, typer.Argument(help="Scene folder.")],
+    out: Annotated[Path, typer.Option(help="Output PNG of the bird's-eye map.")],
+    gallery: Annotated[
+        Path | None, typer.Option(help="Output PNG of the target gallery (default: beside).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the target images' viewpoints.")] = 0,
+) -> None:
+    """Draw the bird's-eye map (rooms, obstacles, numbered targets) and the target gallery."""
+    from connav import viz
+    from connav.world.targets import target_images
+
+    try:
+        cfg, scene, renderer, nav = _load_world(scene_dir)
+        viz.save_figure(viz.birdseye_figure(scene, nav, renderer), out)
+        targets = scene.targets
+        _, images = target_images(targets, nav, renderer, seed, cfg.target_image)
+        gpath = gallery or out.with_name(out.stem + "_targets.png")
+        viz.save_figure(viz.gallery_figure([o.id for o in targets], images), gpath)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {out} and {gpath}")
+
+
+@app.command("retrieval")
+def retrieval(
+    scene_dir: Annotated[Path, typer.Argument(help="Scene folder.")],
+    seed: Annotated[int, typer.Option(help="Seed of the viewpoints.")] = 0,
+    size: Annotated[int, typer.Option(help="Close-up image side [px].")] = 224,
+) -> None:
+    """Top-1/top-5 retrieval of each target image among close-ups taken 60–120° round."""
+    import dataclasses
+
+    from connav.eval.retrieval import evaluate_retrieval
+    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+
+    try:
+        cfg, scene, renderer, nav = _load_world(scene_dir)
+        icfg = dataclasses.replace(cfg.target_image, width_px=size, height_px=size)
+        res = evaluate_retrieval(
+            scene,
+            make_backbone(DEFAULT_BACKBONE),
+            seed,
+            cfg,
+            icfg,
+            nav=nav,
+            renderer=renderer,
+            control=True,
+        )
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"backbone": DEFAULT_BACKBONE, "size_px": size, **res.as_dict()}))
+
+
+@app.command("bench")
+def bench(
+    seed: Annotated[int, typer.Option(help="House seed.")] = 0,
+    repeats: Annotated[int, typer.Option(help="Timed repeats per case.")] = 20,
+    quick: Annotated[bool, typer.Option(help="Fewer repeats of the slow cases.")] = False,
+) -> None:
+    """Time the budgeted operations; prints median, min and max [ms]."""
+    from connav.eval.bench import format_table, run_benchmarks
+
+    typer.echo(format_table(run_benchmarks(seed=seed, repeats=repeats, quick=quick)))
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/demo"),
+    seed: Annotated[int, typer.Option(help="House seed.")] = 0,
+) -> None:
+    """Generate a house, draw its map and target gallery, and render a few views."""
+    from connav import viz
+    from connav.fileio import write_png
+    from connav.world.houses import generate_house
+    from connav.world.targets import target_images
+
+    try:
+        t0 = time.perf_counter()
+        scene_dir = out / "scene"
+        generate_house(seed).save(scene_dir)
+        cfg, scene, renderer, nav = _load_world(scene_dir)
+        viz.save_figure(viz.birdseye_figure(scene, nav, renderer), out / "map.png")
+        _, images = target_images(scene.targets, nav, renderer, seed, cfg.target_image)
+        viz.save_figure(
+            viz.gallery_figure([o.id for o in scene.targets], images), out / "targets.png"
+        )
+        rng = np.random.default_rng(seed)
+        import dataclasses
+
+        cam = dataclasses.replace(cfg.camera, width_px=320, height_px=240)
+        for i in range(4):
+            write_png(out / f"view_{i}.png", renderer.render(nav.sample_free_pose(rng), cam).rgb)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(
+        f"demo: {len(scene.targets)} targets; wrote {out}/map.png, targets.png, view_0..3.png "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+
+
+def main() -> None:
+    try:
+        app()
+    except (ConnavError, OSError) as exc:  # bad input or an unwritable path: one clear line
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

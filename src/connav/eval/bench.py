@@ -1,0 +1,127 @@
+"""``connav bench``: the performance budget, measured (median, min, max over repeats).
+
+Each case builds what it needs once, then times only the operation itself.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from connav.config import CameraConfig, WorldConfig
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    name: str
+    repeats: int
+    median_ms: float
+    min_ms: float
+    max_ms: float
+    note: str = ""
+
+
+def time_it(fn: Callable[[], object], repeats: int, warmup: int = 1) -> list[float]:
+    """Wall times [ms] of ``repeats`` calls after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1000.0)
+    return out
+
+
+def _result(name: str, times: list[float], note: str = "") -> BenchResult:
+    return BenchResult(name, len(times), statistics.median(times), min(times), max(times), note)
+
+
+def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> list[BenchResult]:
+    from connav.perception.backbones import make_backbone
+    from connav.world.houses import generate_house
+    from connav.world.navgrid import NavGrid
+    from connav.world.render import Renderer
+
+    cfg = WorldConfig()
+    results: list[BenchResult] = []
+    gen_repeats = 2 if quick else 5
+    holder: dict[str, object] = {}
+
+    def gen() -> None:
+        holder["scene"] = generate_house(seed, cfg)
+
+    results.append(_result("scene generation (house, 100+ targets)", time_it(gen, gen_repeats, 0)))
+    scene = holder["scene"]
+    from connav.world.scene import Scene
+
+    assert isinstance(scene, Scene)
+    renderer = Renderer(scene)
+    nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
+    rng = np.random.default_rng(seed)
+    poses = [nav.sample_free_pose(rng) for _ in range(repeats)]
+    it = iter(poses * 4)
+
+    def render(cam: CameraConfig) -> Callable[[], object]:
+        return lambda: renderer.render(next(it), cam)
+
+    results.append(
+        _result(
+            "render one 128x128 RGB-D view",
+            time_it(render(CameraConfig()), repeats),
+            f"{renderer.n_faces} triangles",
+        )
+    )
+    results.append(
+        _result(
+            "render one 224x224 RGB-D view",
+            time_it(render(CameraConfig(width_px=224, height_px=224)), repeats),
+        )
+    )
+    src = poses[0].xy[None]
+    n_cells = int(nav.traversable.sum())
+    for conn in ("4", "any"):
+        nav.distance_field(src, conn)  # builds the move graph once, as every user does
+
+        def field(c: str = conn) -> object:
+            return nav.distance_field(src, c)
+
+        results.append(
+            _result(
+                f"all-cells geodesics ({conn}-connected)",
+                time_it(field, repeats),
+                f"{nav.grid.rows}x{nav.grid.cols} grid, {n_cells} free cells",
+            )
+        )
+    backbone = make_backbone("efficientnet_lite0")
+    for px in (128, 224):
+        views = np.stack(
+            [renderer.render(p, CameraConfig(width_px=px, height_px=px)).rgb for p in poses[:32]]
+        )
+
+        def embed(v: np.ndarray = views) -> object:
+            return backbone.embed(v)
+
+        times = time_it(embed, 3 if quick else 5)
+        per_view = [t / len(views) for t in times]
+        results.append(
+            _result(f"embed one view {px}x{px} (efficientnet_lite0, batch 32)", per_view)
+        )
+    return results
+
+
+def format_table(results: list[BenchResult]) -> str:
+    head = (
+        f"| {'operation':<52} | {'n':>3} | {'median ms':>9} | {'min ms':>8} | {'max ms':>8} | note"
+    )
+    lines = [head, "|" + "-" * 54 + "|-----|-----------|----------|----------|-----"]
+    for r in results:
+        lines.append(
+            f"| {r.name:<52} | {r.repeats:>3} | {r.median_ms:>9.2f} | {r.min_ms:>8.2f} | "
+            f"{r.max_ms:>8.2f} | {r.note}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,160 @@
+"""The simulator: one small :class:`Simulator` interface, and the built-in ray-cast backend.
+
+``IndoorSim`` — spec
+--------------------
+* **State**: the robot's pose in the world (hidden from the agent) and its start pose, which
+  is the origin of the robot's own map frame.
+* **Actions** (:data:`ACTIONS`): ``forward``, ``backward``, ``left``, ``right`` translate by
+  ``step_m`` along the robot's own ±x / ±y axes (REP 103: x forward, y left) without turning;
+  ``turn_left`` / ``turn_right`` turn in place by ``turn_deg``. A translation whose straight
+  segment leaves the traversable cells is refused: the robot stays put and the step reports
+  ``collided``.
+* **Observation** (:class:`Observation`): RGB ``(H, W, 3)`` uint8, depth ``(H, W)`` float32
+  z-depth [m] (0 = no return), and the pose in the robot's own frame (its start pose).
+* **Detection** (:meth:`IndoorSim.target_detected`): the paper's ideal detector — some ray of
+  a fan over the detector's horizontal FOV (40°) and the camera's vertical FOV hits the target
+  no farther than ``range_m`` (1.6 m, horizontal distance).
+* **Ground truth** is reachable only through methods whose names say so
+  (``true_pose_world``); the agent never calls them.
+
+Another backend (habitat-sim, for users who have it) implements the same interface.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from connav.config import WorldConfig
+from connav.errors import ConnavError
+from connav.geometry import SE2
+from connav.world.navgrid import NavGrid
+from connav.world.render import Renderer
+from connav.world.scene import Scene
+
+ACTIONS = ("forward", "backward", "left", "right", "turn_left", "turn_right")
+_TRANSLATIONS = {
+    "forward": (1.0, 0.0),
+    "backward": (-1.0, 0.0),
+    "left": (0.0, 1.0),
+    "right": (0.0, -1.0),
+}
+
+
+@dataclass(frozen=True)
+class Observation:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32
+    pose: SE2  # in the robot's own frame (its start pose)
+    collided: bool = False
+
+
+class Simulator(abc.ABC):
+    """What the agent may use of a world."""
+
+    @abc.abstractmethod
+    def reset(self, start_world: SE2) -> Observation:
+        """Place the robot; its own frame is anchored here."""
+
+    @abc.abstractmethod
+    def step(self, action: str) -> Observation:
+        """Apply one action of :data:`ACTIONS` and observe."""
+
+    @abc.abstractmethod
+    def observe(self) -> Observation:
+        """Observe without moving."""
+
+    @abc.abstractmethod
+    def target_detected(self, target_id: int) -> bool:
+        """The ideal detector: is ``target_id`` in view, within range, now?"""
+
+
+class IndoorSim(Simulator):
+    """The built-in backend over a :class:`Scene`: Embree camera, 0.1 m navigation grid."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        config: WorldConfig | None = None,
+        renderer: Renderer | None = None,
+        nav: NavGrid | None = None,
+    ) -> None:
+        self.scene = scene
+        self.config = config or WorldConfig()
+        self.renderer = renderer or Renderer(scene)
+        self.nav = nav or NavGrid.from_scene(scene, self.config.robot, self.config.map.resolution_m)
+        self._pose_world: SE2 | None = None
+        self._start_world: SE2 | None = None
+        self._detector_dirs = self._detector_fan()
+
+    # ------------------------------------------------------------------ ground truth
+    def true_pose_world(self) -> SE2:
+        if self._pose_world is None:
+            raise ConnavError("the simulator has not been reset")
+        return self._pose_world
+
+    # ------------------------------------------------------------------ interface
+    def reset(self, start_world: SE2) -> Observation:
+        self.nav.check_pose(start_world)
+        self._pose_world = start_world
+        self._start_world = start_world
+        return self.observe()
+
+    def step(self, action: str) -> Observation:
+        pose = self.true_pose_world()
+        robot = self.config.robot
+        if action in _TRANSLATIONS:
+            fx, fy = _TRANSLATIONS[action]
+            moved = pose @ SE2(fx * robot.step_m, fy * robot.step_m, 0.0)
+            if not self.nav.segment_clear(pose.xy, moved.xy):
+                return self._observation(collided=True)
+            self._pose_world = moved
+        elif action in ("turn_left", "turn_right"):
+            sign = 1.0 if action == "turn_left" else -1.0
+            self._pose_world = pose @ SE2(0.0, 0.0, sign * math.radians(robot.turn_deg))
+        else:
+            raise ConnavError(f"unknown action {action!r} (known: {', '.join(ACTIONS)})")
+        return self._observation(collided=False)
+
+    def observe(self) -> Observation:
+        return self._observation(collided=False)
+
+    def target_detected(self, target_id: int) -> bool:
+        pose = self.true_pose_world()
+        cam = self.config.camera
+        eye = np.array([pose.x_m, pose.y_m, cam.height_m], dtype=np.float32)
+        c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)
+        dirs = self._detector_dirs @ rot.T
+        hits = self.renderer.cast(np.broadcast_to(eye, dirs.shape), dirs)
+        horizontal = hits.distance_m * np.hypot(dirs[:, 0], dirs[:, 1])
+        obj = np.where(hits.hit, self.renderer.face_object[np.maximum(hits.face, 0)], -1)
+        return bool(np.any((obj == target_id) & (horizontal <= self.config.detector.range_m)))
+
+    # ------------------------------------------------------------------ helpers
+    def pose_in_own_frame(self) -> SE2:
+        assert self._start_world is not None
+        return self._start_world.inverse() @ self.true_pose_world()
+
+    def _observation(self, collided: bool) -> Observation:
+        view = self.renderer.render(self.true_pose_world(), self.config.camera)
+        return Observation(view.rgb, view.depth_m, self.pose_in_own_frame(), collided)
+
+    def _detector_fan(self) -> np.ndarray:
+        """Unit directions (robot frame) every 1° over the detector FOV and camera VFOV."""
+        cam, det = self.config.camera, self.config.detector
+        half_h = math.radians(det.fov_deg) / 2
+        vfov = 2 * math.atan(
+            math.tan(math.radians(cam.hfov_deg) / 2) * cam.height_px / cam.width_px
+        )
+        pitch = math.radians(cam.pitch_deg)
+        az = np.radians(np.arange(-math.degrees(half_h), math.degrees(half_h) + 1e-9, 1.0))
+        el = pitch + np.radians(
+            np.arange(-math.degrees(vfov) / 2, math.degrees(vfov) / 2 + 1e-9, 1.0)
+        )
+        a, e = np.meshgrid(az, el)
+        d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+        return d.reshape(-1, 3).astype(np.float32)

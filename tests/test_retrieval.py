@@ -1,0 +1,39 @@
+"""Targets are distinguishable: each target image retrieves its own object among close-ups of
+all targets taken 60–120° further round, with the default backbone at the default size."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from connav.eval.retrieval import evaluate_retrieval, retrieval_ranks
+from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+from connav.world.houses import generate_house
+
+
+def test_retrieval_ranks_by_hand() -> None:
+    q = np.array([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+    g = np.array([[0.8, 0.6], [1.0, 0.0], [0.6, 0.8]])
+    # row 0: own 0.8, beaten by 1.0 -> rank 1; row 1: own 0.0, beaten by 0.6 and 0.8 -> 2;
+    # row 2: own 1.0, nothing beats it -> 0.
+    assert retrieval_ranks(q, g).tolist() == [1, 2, 0]
+
+
+def test_ties_count_against_the_query() -> None:
+    q = np.array([[1.0, 0.0]])
+    g = np.array([[1.0, 0.0]])
+    assert retrieval_ranks(q, g).tolist() == [0]
+    assert retrieval_ranks(np.array([[1.0, 0.0], [1.0, 0.0]]), np.ones((2, 2))).tolist() == [1, 1]
+
+
+@pytest.mark.slow
+def test_targets_of_a_generated_house_are_distinguishable() -> None:
+    scene = generate_house(0)
+    res = evaluate_retrieval(scene, make_backbone(DEFAULT_BACKBONE), seed=0, control=True)
+    assert res.n_targets >= 100
+    assert res.n_queries >= 100, "too few targets have a clear viewpoint 60-120 deg round"
+    assert res.top1 >= 0.5, res.as_dict()
+    assert res.top5 >= 0.8, res.as_dict()
+    # The control: with the object erased from the target image, retrieval falls to about
+    # chance (1 % top-1), so what is recognised is the object, not its room.
+    assert res.erased_top1 <= 0.1, res.as_dict()
