@@ -45,7 +45,9 @@ def box_mesh(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> 
     return trimesh.creation.box(extents=hi_a - lo_a, transform=tf)
 
 
-def coloured_box(lo, hi, rgb) -> trimesh.Trimesh:  # type: ignore[no-untyped-def]
+def coloured_box(
+    lo: tuple[float, float, float], hi: tuple[float, float, float], rgb: tuple[int, int, int]
+) -> trimesh.Trimesh:
     m = box_mesh(lo, hi)
     fc = np.tile(np.array([*rgb, 255], dtype=np.uint8), (len(m.faces), 1))
     m.visual = trimesh.visual.ColorVisuals(m, face_colors=fc)

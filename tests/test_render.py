@@ -4,6 +4,7 @@ misses, top-down views and ray casting; and the target images of connav.world.ta
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -36,16 +37,16 @@ def focal(width: int, hfov_deg: float) -> float:
     return width / 2 / math.tan(math.radians(hfov_deg) / 2)
 
 
-def facing_quad(
-    x: float, y0: float, y1: float, z0: float, z1: float, **kw: object
-) -> trimesh.Trimesh:
+def facing_quad(x: float, y0: float, y1: float, z0: float, z1: float, **kw: Any) -> trimesh.Trimesh:
     """A quad in the plane ``x`` (facing a camera at the origin looking along +x); corner 0 is
     (y1, z0) — the bottom left as the camera sees it — then counter-clockwise."""
     v = [[x, y1, z0], [x, y0, z0], [x, y0, z1], [x, y1, z1]]
-    return trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False, **kw)  # type: ignore[arg-type]
+    return trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False, **kw)
 
 
-def textured_quad(x: float, y0: float, y1: float, z0: float, z1: float, tex: np.ndarray):  # type: ignore[no-untyped-def]
+def textured_quad(
+    x: float, y0: float, y1: float, z0: float, z1: float, tex: np.ndarray
+) -> trimesh.Trimesh:
     """u runs from the image's left edge (y1) to its right (y0), v from bottom (z0) to top."""
     m = facing_quad(x, y0, y1, z0, z1)
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
@@ -153,7 +154,7 @@ def test_pitch_looks_down_and_misses_are_zero_black() -> None:
     r = renderer_of({"floor": floor})
     w, h, hfov, pitch, eye_z = 33, 33, 90.0, math.radians(-20.0), 1.5
     view = r.render_look(np.array([0.0, 0.0, eye_z]), 0.7, pitch, w, h, hfov)
-    cc, rr = pixel_offsets(w, h)
+    _, rr = pixel_offsets(w, h)
     f = focal(w, hfov)
     # Unnormalised ray = f·forward − cc·left − rr·up with forward = (cos p, 0, sin p),
     # up = (−sin p, 0, cos p); its z, and the z-depth of its floor hit, follow.
@@ -316,11 +317,6 @@ def test_shading_is_two_sided() -> None:
     assert a[16, 16, 0] > 75
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: houses.textured_part keeps trimesh's default SimpleMaterial diffuse "
-    "(102/255) as base colour factor, so generated surfaces render at 40 % of their colour",
-)
 def test_house_texture_renders_its_colour() -> None:
     from connav.world.houses import textured_part
 
@@ -355,6 +351,22 @@ def test_object_id_buffer_is_the_object_facing_the_camera() -> None:
     np.testing.assert_array_equal(view.object_id, np.where(on_box, 7, -1))
     np.testing.assert_allclose(view.depth_m, np.where(on_box, 2.0, 5.0), rtol=1e-5)
     assert np.all(view.rgb[on_box][:, 1] > view.rgb[on_box][:, 0])  # the green box
+
+
+def test_hide_object_renders_the_scene_without_it() -> None:
+    wall = coloured_box((5, -20, -20), (5.2, 20, 20), (200, 200, 200))
+    box = coloured_box((2, -0.5, -0.5), (2.5, 0.5, 0.5), (10, 200, 10))
+    with_box = Renderer(Scene({"wall": wall, "obj0007_box": box}, []))
+    without = Renderer(Scene({"wall": wall}, []))
+    w, hfov = 40, 90.0
+    hidden = with_box.render_look(ORIGIN, 0.0, 0.0, w, w, hfov, hide_object=7)
+    ref = without.render_look(ORIGIN, 0.0, 0.0, w, w, hfov)
+    np.testing.assert_array_equal(hidden.object_id, ref.object_id)
+    np.testing.assert_allclose(hidden.depth_m, ref.depth_m, atol=1e-3)
+    np.testing.assert_array_equal(hidden.rgb, ref.rgb)
+    # Hiding another id changes nothing.
+    shown = with_box.render_look(ORIGIN, 0.0, 0.0, w, w, hfov, hide_object=8)
+    assert (shown.object_id == 7).sum() == 100
 
 
 def test_object_id_in_the_tiny_scene(tiny: World) -> None:

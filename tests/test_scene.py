@@ -48,7 +48,7 @@ def edit_json(scene_dir: Path, change: Callable[[dict[str, Any]], None]) -> None
     p.write_text(json.dumps(meta))
 
 
-def obj_entry(oid: int, lo: list[float], hi: list[float], **extra: Any) -> dict[str, Any]:
+def obj_entry(oid: Any, lo: list[float], hi: list[float], **extra: Any) -> dict[str, Any]:
     return {"id": oid, "name": f"o{oid}", "bbox_min": lo, "bbox_max": hi, **extra}
 
 
@@ -67,9 +67,9 @@ def test_round_trip_preserves_geometry_and_appearance(saved_tiny: Path) -> None:
     assert sorted(loaded.meshes) == sorted(orig.meshes)
     for name, m in orig.meshes.items():
         got = loaded.meshes[name]
-        # z-up metres again after the y-up file.
-        np.testing.assert_allclose(got.vertices, m.vertices, atol=1e-6, err_msg=name)
-        np.testing.assert_array_equal(got.faces, m.faces, err_msg=name)
+        # z-up metres again after the y-up file; the same triangles in the same order
+        # (face-coloured meshes are written with a vertex per corner, so compare corners).
+        np.testing.assert_allclose(got.triangles, m.triangles, atol=1e-6, err_msg=name)
     np.testing.assert_allclose(loaded.bounds(), [[0, 0, -0.02], [8, 4, 2.5]], atol=1e-6)
     # The floor's UVs and texture survive.
     floor = loaded.meshes["floor"]
@@ -123,11 +123,6 @@ def test_loaded_scene_renders_like_the_original(saved_tiny: Path) -> None:
         np.testing.assert_array_equal(a.object_id, b.object_id)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: Scene.save turns face colours into vertex colours, so faces of different "
-    "colours that share vertices come back blended",
-)
 def test_round_trip_keeps_distinct_face_colours(tmp_path: Path) -> None:
     box = coloured_box((0, 0, 0), (1, 1, 1), (255, 0, 0))
     fc = box.visual.face_colors.copy()
@@ -149,6 +144,15 @@ def test_save_overwrites_a_previous_scene_and_leaves_no_temporaries(tmp_path: Pa
     np.testing.assert_allclose(loaded.bounds(), [[0, 0, 0], [1, 2, 3]], atol=1e-6)
 
 
+def test_save_onto_a_file_is_refused(tmp_path: Path) -> None:
+    target = tmp_path / "scene"
+    target.write_text("keep me")
+    with pytest.raises(ConnavError, match="it is a file, not a folder"):
+        tiny_scene().save(target)
+    assert target.read_text() == "keep me"
+    assert sorted(os.listdir(tmp_path)) == ["scene"]
+
+
 def test_save_under_a_file_raises_and_writes_nothing(tmp_path: Path) -> None:
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("x")
@@ -158,11 +162,6 @@ def test_save_under_a_file_raises_and_writes_nothing(tmp_path: Path) -> None:
     assert blocker.read_text() == "x"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: atomic_write_many renames one file after the other, so when the second "
-    "rename fails scene.glb is already in place without its scene.json",
-)
 def test_save_failing_on_the_second_file_leaves_neither(tmp_path: Path) -> None:
     (tmp_path / "scene.json").mkdir()  # the rename of scene.json onto a folder fails
     with pytest.raises(OSError):
@@ -355,7 +354,7 @@ def test_import_mesh_bad_input(tmp_path: Path) -> None:
 def test_load_missing_folder_and_missing_json(tmp_path: Path) -> None:
     with pytest.raises(ConnavError, match="scene folder not found"):
         Scene.load(tmp_path / "nowhere")
-    with pytest.raises(ConnavError, match="no scene.json"):
+    with pytest.raises(ConnavError, match=r"no scene\.json"):
         Scene.load(tmp_path)
 
 
@@ -435,17 +434,22 @@ def test_load_corrupt_or_empty_mesh(scene_copy: Path) -> None:
         Scene.load(scene_copy)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason='BUG: SceneObject.from_json reads "is_target": "false" as True (bool of a string)',
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        (obj_entry(1, [0, 0, 0], [1, 1, 1], is_target="false"), "is_target must be true or false"),
+        (obj_entry(1, [0, 0, 0], [1, 1, 1], is_target=0), "is_target must be true or false"),
+        (obj_entry("3", [0, 0, 0], [1, 1, 1]), "object id must be an integer"),
+        (obj_entry(1.5, [0, 0, 0], [1, 1, 1]), "object id must be an integer"),
+        (obj_entry(True, [0, 0, 0], [1, 1, 1]), "object id must be an integer"),
+    ],
 )
-def test_load_refuses_or_reads_a_string_boolean(scene_copy: Path) -> None:
-    edit_json(scene_copy, _set_objects([obj_entry(1, [0, 0, 0], [1, 1, 1], is_target="false")]))
-    try:
-        loaded = Scene.load(scene_copy)
-    except ConnavError:
-        return
-    assert loaded.objects[0].is_target is False
+def test_load_refuses_mistyped_object_fields(
+    scene_copy: Path, entry: dict[str, Any], message: str
+) -> None:
+    edit_json(scene_copy, _set_objects([entry]))
+    with pytest.raises(ConnavError, match=message):
+        Scene.load(scene_copy)
 
 
 def test_room_contains() -> None:

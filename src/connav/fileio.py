@@ -17,21 +17,47 @@ def _umask() -> int:
 
 
 def atomic_write_many(files: dict[Path, bytes]) -> None:
-    """Write each file to a temporary sibling first, then rename them all into place."""
+    """Write all ``files`` or none of them.
+
+    Each file goes to a temporary sibling first; then they are renamed into place. If a rename
+    fails, the earlier ones are undone: the files they replaced come back.
+    """
     temps: list[tuple[str, Path]] = []
+    done: list[tuple[Path, str | None]] = []  # renamed into place, with the file it replaced
     try:
         for path, data in files.items():
             fd, tmp = tempfile.mkstemp(prefix="." + path.name, dir=path.parent)
+            temps.append((tmp, path))
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
             os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
-            temps.append((tmp, path))
         for tmp, path in temps:
-            os.replace(tmp, path)
+            backup = None
+            if path.is_file():
+                fd, backup = tempfile.mkstemp(prefix="." + path.name + ".old", dir=path.parent)
+                os.close(fd)
+                os.replace(path, backup)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                if backup is not None:
+                    os.replace(backup, path)
+                raise
+            done.append((path, backup))
+    except BaseException:
+        for path, backup in reversed(done):
+            if backup is None:
+                path.unlink()
+            else:
+                os.replace(backup, path)
+        raise
     finally:
         for tmp, _ in temps:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+    for _, backup in done:
+        if backup is not None:
+            os.unlink(backup)
 
 
 def png_bytes(image: np.ndarray) -> bytes:

@@ -127,7 +127,11 @@ def textured_part(
     )
     world = flat @ transform[:3, :3].T + transform[:3, 3]
     faces = np.arange(len(flat)).reshape(-1, 3)
-    visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture))
+    # A white base colour: the texture alone gives the colour (trimesh's default is grey).
+    material = trimesh.visual.material.PBRMaterial(
+        baseColorTexture=Image.fromarray(texture), baseColorFactor=[255, 255, 255, 255]
+    )
+    visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
     return trimesh.Trimesh(world, faces, visual=visual, process=False)
 
 

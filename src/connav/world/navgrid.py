@@ -4,13 +4,15 @@ A cell is *free floor* when rays cast straight down from the top of the robot's 
 (2×2 per cell) all first meet a surface at floor level; it is an *obstacle* when any of them
 meets a surface inside the band ``(obstacle_min_z_m, height_m]`` or starts inside a solid
 (its first hit is a back face, as inside a wall). *Traversable* cells are
-free floor farther than the robot radius from every obstacle or unknown cell, and in the
+free floor farther than the robot radius plus half a cell from every obstacle or unknown
+cell (so a robot anywhere in a traversable cell keeps its disc off obstacles), and in the
 largest 4-connected component (the house, not a sealed cupboard).
 
 Geodesics (Dijkstra on a move graph over traversable cells, ``scipy.sparse.csgraph``): ``"4"``
 is the exact shortest path under 4-connected moves (one resolution per move); ``"any"``
 approximates any-angle paths with a 16-neighbourhood (moves of (1,0), (1,1) and (2,1) cells,
-none cutting a corner), within 2.7 % of the Euclidean length in open space.
+none cutting a corner), within 2.75 % of the Euclidean length in open space
+(the bound is 1 / cos(atan(1/2) / 2)).
 """
 
 from __future__ import annotations
@@ -127,7 +129,8 @@ class NavGrid:
         """Traversability from hand-made masks (tests, imported occupancy maps)."""
         if free_floor.shape != grid.shape or obstacle.shape != grid.shape:
             raise ValueError("masks must have the grid's shape")
-        r = robot_radius_m / grid.resolution_m
+        # The robot's centre may be anywhere in its cell: inflate by half a cell more.
+        r = robot_radius_m / grid.resolution_m + 0.5
         n = int(math.ceil(r))
         yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
         disk = np.hypot(xx, yy) <= r + 1e-9

@@ -305,8 +305,21 @@ def export_glb(meshes: dict[str, trimesh.Trimesh]) -> bytes:
     to_y_up = np.linalg.inv(_Y_UP_TO_Z_UP)
     scene = trimesh.Scene()
     for name in sorted(meshes):
+        mesh = meshes[name]
+        visual = mesh.visual
+        if isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "face":
+            # glTF has no face colours; trimesh writes vertex colours, which would blend
+            # faces sharing a vertex. Give each face its own vertices first.
+            colours = np.asarray(visual.face_colors)
+            flat = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].reshape(-1, 3)
+            mesh = trimesh.Trimesh(
+                flat,
+                np.arange(len(flat)).reshape(-1, 3),
+                vertex_colors=np.repeat(colours, 3, axis=0),
+                process=False,
+            )
         # The axis change rides on the node transform, so no mesh is copied.
-        scene.add_geometry(meshes[name], node_name=name, geom_name=name, transform=to_y_up)
+        scene.add_geometry(mesh, node_name=name, geom_name=name, transform=to_y_up)
     data = scene.export(file_type="glb")
     assert isinstance(data, bytes)
     return data
