@@ -5,10 +5,13 @@ Each case builds what it needs once, then times only the operation itself.
 
 from __future__ import annotations
 
+import shutil
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -52,10 +55,18 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
     gen_repeats = 2 if quick else 5
     holder: dict[str, object] = {}
 
-    def gen() -> None:
-        holder["scene"] = generate_house(seed, cfg)
+    tmp = Path(tempfile.mkdtemp(prefix="connav-bench-"))
 
-    results.append(_result("scene generation (house, 100+ targets)", time_it(gen, gen_repeats, 0)))
+    def gen() -> None:
+        scene = generate_house(seed, cfg)
+        scene.save(tmp)  # what `connav scene generate` does
+        holder["scene"] = scene
+
+    try:
+        gen_times = time_it(gen, gen_repeats, 0)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    results.append(_result("scene generation + save (house, 100+ targets)", gen_times))
     scene = holder["scene"]
     from connav.world.scene import Scene
 
