@@ -86,3 +86,72 @@ def gallery_figure(ids: list[int], images: np.ndarray, columns: int = 12) -> Fig
         ax.set_title(str(oid), fontsize=6, pad=1)
     fig.subplots_adjust(wspace=0.05, hspace=0.25)
     return fig
+
+
+def episode_figure(
+    grid: GridSpec,
+    occupied: np.ndarray,
+    free: np.ndarray,
+    object_logodds: np.ndarray,
+    poses_own: np.ndarray,
+    subgoals_own: np.ndarray,
+    target_own_xy: np.ndarray | None,
+    title: str,
+) -> Figure:
+    """Two panels in the robot's own frame: the obstacle map with the path and sub-goals, and
+    the object map (log-odds) with the target (ground truth, drawn for the reader only)."""
+    known = occupied | free
+    rows, cols = np.nonzero(known)
+    if len(rows):
+        pad = 20
+        r0, r1 = max(0, rows.min() - pad), min(grid.rows, rows.max() + pad)
+        c0, c1 = max(0, cols.min() - pad), min(grid.cols, cols.max() + pad)
+    else:
+        r0, r1, c0, c1 = 0, grid.rows, 0, grid.cols
+    x0 = grid.origin_x_m + c0 * grid.resolution_m
+    y0 = grid.origin_y_m + r0 * grid.resolution_m
+    extent = (x0, x0 + (c1 - c0) * grid.resolution_m, y0, y0 + (r1 - r0) * grid.resolution_m)
+    occ = np.full((r1 - r0, c1 - c0, 3), 0.55)
+    occ[free[r0:r1, c0:c1]] = 1.0
+    occ[occupied[r0:r1, c0:c1]] = 0.0
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    axes[0].imshow(occ, origin="lower", extent=extent, interpolation="nearest")
+    lo = np.where(known, object_logodds, np.nan)[r0:r1, c0:c1]
+    vmax = float(np.nanmax(np.abs(lo))) if np.any(np.isfinite(lo)) else 1.0
+    im = axes[1].imshow(
+        lo,
+        origin="lower",
+        extent=extent,
+        cmap="RdBu_r",
+        vmin=-vmax,
+        vmax=vmax,
+        interpolation="nearest",
+    )
+    fig.colorbar(im, ax=axes[1], fraction=0.046, label="object-map log-odds")
+    for ax in axes:
+        if len(poses_own):
+            ax.plot(poses_own[:, 0], poses_own[:, 1], "-", color="tab:orange", lw=1.2)
+            ax.plot(poses_own[0, 0], poses_own[0, 1], "o", color="tab:green", label="start")
+        if len(subgoals_own):
+            ax.plot(
+                subgoals_own[:, 0], subgoals_own[:, 1], "x", color="tab:purple", label="sub-goals"
+            )
+            for i, (x, y) in enumerate(subgoals_own):
+                ax.text(x, y, str(i), fontsize=6, color="tab:purple")
+        if target_own_xy is not None:
+            ax.plot(
+                target_own_xy[0],
+                target_own_xy[1],
+                "*",
+                ms=12,
+                color="gold",
+                mec="k",
+                label="target",
+            )
+        ax.set_xlabel("x [m] (robot's own frame)")
+        ax.set_ylabel("y [m]")
+    axes[0].legend(loc="upper right", fontsize=7)
+    axes[0].set_title("obstacle map, path, sub-goals")
+    axes[1].set_title("student's object map")
+    fig.suptitle(title)
+    return fig

@@ -1,0 +1,222 @@
+"""The student's control loop.
+
+Methods (:data:`METHODS`):
+
+* ``wo_merge`` — the paper's information-gain planner on the student's own object map;
+* ``frontier`` — a random frontier sub-goal (seeded), no object map;
+* ``proposed`` — ``wo_merge`` plus the teacher's map merged under localisation hypotheses
+  (the transfer issue; not in this module yet).
+
+Loop: observe (RGB-D) → update the obstacle map and the student's object map (cells within
+``visited_radius_m`` of a visited pose are target-free) → the global planner picks a frontier
+sub-goal → the local planner drives there with four moves, and the robot looks once around at
+the sub-goal → … until the ideal detector fires (success) or the step budget ends (failure). At
+the start the robot turns once around in place to see where it stands. The agent sees only its observations (images, depth, its pose in
+its own frame) and the target image; the simulator's ground truth stays in the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from connav.config import WorldConfig
+from connav.errors import ConnavError
+from connav.geometry import SE2, GridSpec
+from connav.mapping.object_map import ObjectMap, ObjectMapConfig
+from connav.mapping.occupancy import OccupancyMap
+from connav.perception.backbones import Backbone
+from connav.perception.similarity import cell_similarity
+from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
+from connav.planning.local_planner import LocalPlanner
+from connav.world.sim import IndoorSim, Observation
+
+METHODS = ("wo_merge", "frontier")
+_PLANNER_OF = {"wo_merge": "info_gain", "frontier": "random_frontier", "proposed": "info_gain"}
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    method: str = "wo_merge"
+    max_steps: int = 500  # actions, turns included
+    map_half_size_m: float = 25.0  # the student's map spans ±this around its start
+    visited_radius_m: float = 1.0
+    initial_spin: bool = True
+    look_around_at_subgoals: bool = True  # turn once around at each reached sub-goal
+    object_map: ObjectMapConfig = field(default_factory=ObjectMapConfig)
+
+
+@dataclass
+class EpisodeTrace:
+    """What happened, for metrics and pictures. World positions come from the simulator."""
+
+    success: bool = False
+    steps: int = 0
+    positions_world: list[tuple[float, float]] = field(default_factory=list)
+    poses_own: list[tuple[float, float, float]] = field(default_factory=list)
+    subgoals_own: list[tuple[float, float]] = field(default_factory=list)
+    end_reason: str = ""
+
+
+class Student:
+    """One student robot: its maps, planners, and what it knows of its target."""
+
+    def __init__(
+        self,
+        sim: IndoorSim,
+        target_embedding: np.ndarray,
+        backbone: Backbone,
+        config: AgentConfig,
+        world: WorldConfig,
+        rng: np.random.Generator,
+    ) -> None:
+        if config.method not in _PLANNER_OF:
+            raise ConnavError(f"unknown method {config.method!r} (known: {', '.join(METHODS)})")
+        self.sim = sim
+        self.target_embedding = target_embedding
+        self.backbone = backbone
+        self.config = config
+        self.world = world
+        self.rng = rng
+        half = config.map_half_size_m
+        res = world.map.resolution_m
+        n = int(round(2 * half / res))
+        self.grid = GridSpec(-half, -half, res, n, n)
+        self.occupancy = OccupancyMap(self.grid, world.camera)
+        self.object_map = ObjectMap(self.grid, world.camera, config.object_map)
+        self.planner = make_planner(_PLANNER_OF[config.method])
+        self.visited = np.zeros(self.grid.shape, dtype=bool)
+        self._visited_disk = self._disk(config.visited_radius_m)
+        self._body_disk = self._disk(world.robot.radius_m)
+        self.trace = EpisodeTrace()
+        self.excluded_xy: list[tuple[float, float]] = []  # sub-goals that could not be reached
+        self.collided = False
+
+    def _disk(self, radius_m: float) -> np.ndarray:
+        r = radius_m / self.grid.resolution_m
+        n = int(math.ceil(r))
+        yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
+        return np.hypot(xx, yy) <= r + 1e-9
+
+    def _stamp(self, mask: np.ndarray, disk: np.ndarray, xy: np.ndarray) -> None:
+        rc = self.grid.world_to_cell(xy[None])[0]
+        n = disk.shape[0] // 2
+        r0, c0 = rc[0] - n, rc[1] - n
+        rs, cs = max(0, r0), max(0, c0)
+        re, ce = min(self.grid.rows, r0 + disk.shape[0]), min(self.grid.cols, c0 + disk.shape[1])
+        if rs < re and cs < ce:
+            mask[rs:re, cs:ce] |= disk[rs - r0 : re - r0, cs - c0 : ce - c0]
+
+    # ------------------------------------------------------------------ sensing
+    def observe(self, obs: Observation) -> None:
+        self.occupancy.update(obs.depth_m, obs.pose)
+        # The robot stands here: its footprint is free floor.
+        body = np.zeros(self.grid.shape, dtype=bool)
+        self._stamp(body, self._body_disk, obs.pose.xy)
+        self.occupancy.logodds[body] = np.minimum(self.occupancy.logodds[body], -1.0)
+        self._stamp(self.visited, self._visited_disk, obs.pose.xy)
+        if self.config.method != "frontier":
+            fm = self.backbone.feature_map(obs.rgb)
+            sims = cell_similarity(self.target_embedding, fm)[0]
+            self.object_map.add_view(obs.depth_m, obs.pose, sims)
+        self.trace.poses_own.append(obs.pose.as_tuple())
+        world = self.sim.true_pose_world()
+        self.trace.positions_world.append((world.x_m, world.y_m))
+
+    def primary(self) -> np.ndarray:
+        """The primary channel the planner scores: object-map probability, 0 where visited."""
+        if self.config.method == "frontier":
+            return np.zeros(self.grid.shape, dtype=np.float32)
+        p = self.object_map.probability().copy()
+        p[self.visited] = 0.0
+        return p
+
+    def traversable(self) -> np.ndarray:
+        return self.occupancy.traversable(self.world.robot.radius_m) & self.occupancy.free
+
+    def planner_input(self, pose_xy: np.ndarray) -> PlannerInput:
+        rc = self.grid.world_to_cell(pose_xy[None])[0]
+        visited_xy = np.array([p[:2] for p in self.trace.poses_own] + self.excluded_xy)
+        return PlannerInput(
+            grid=self.grid,
+            traversable=self.traversable(),
+            free=self.occupancy.free,
+            unknown=self.occupancy.unknown,
+            robot_rc=(int(rc[0]), int(rc[1])),
+            visited_xy=visited_xy,
+            primary=self.primary(),
+            secondary=np.zeros(self.grid.shape, dtype=np.float32),
+        )
+
+    # ------------------------------------------------------------------ acting
+    def _act(self, action: str, target_id: int) -> bool:
+        """One action; True when the episode is over (success or budget)."""
+        obs = self.sim.step(action)
+        self.trace.steps += 1
+        self.collided = obs.collided
+        if obs.collided:
+            # A bump: whatever the map thought, the cell ahead is blocked.
+            ahead = obs.pose @ SE2(self.world.robot.step_m, 0.0, 0.0)
+            rc = self.grid.world_to_cell(ahead.xy[None])[0]
+            if self.grid.in_bounds(rc[None])[0]:
+                self.occupancy.logodds[rc[0], rc[1]] = self.occupancy.config.clamp_logodds
+        self.observe(obs)
+        if self.sim.target_detected(target_id):
+            self.trace.success = True
+            self.trace.end_reason = "detected"
+            return True
+        if self.trace.steps >= self.config.max_steps:
+            self.trace.end_reason = "budget"
+            return True
+        return False
+
+    def _spin(self, target_id: int) -> bool:
+        """Turn once around in place, observing; True when the episode is over. A full turn,
+        so the heading stays on the grid's axes."""
+        turns = int(round(2 * math.pi / math.radians(self.world.robot.turn_deg)))
+        return any(self._act("turn_left", target_id) for _ in range(turns))
+
+    def run(self, target_id: int, first: Observation) -> EpisodeTrace:
+        """Drive until the detector fires or the budget ends. ``target_id`` is used only by
+        the ideal detector, as in the paper."""
+        self.observe(first)
+        if self.sim.target_detected(target_id):
+            self.trace.success, self.trace.end_reason = True, "detected"
+            return self.trace
+        if self.config.initial_spin and self._spin(target_id):
+            return self.trace
+        turn_rad = math.radians(self.world.robot.turn_deg)
+        while True:
+            pose = self.trace.poses_own[-1]
+            pose_xy = np.array(pose[:2])
+            subgoal: Subgoal | None = self.planner.choose(self.planner_input(pose_xy), self.rng)
+            if subgoal is None:
+                self.trace.end_reason = "explored"
+                return self.trace
+            sxy = self.grid.cell_to_world(np.array([subgoal.cell]))[0]
+            self.trace.subgoals_own.append((float(sxy[0]), float(sxy[1])))
+            local = LocalPlanner(
+                self.grid, self.traversable(), subgoal.cell, self.world.robot.step_m, turn_rad
+            )
+            moved = False
+            while True:
+                here = SE2(*self.trace.poses_own[-1])
+                step = local.next_step(here, self.traversable())
+                if step.done == "reached" and self.config.look_around_at_subgoals:
+                    if self._spin(target_id):
+                        return self.trace
+                if step.done is not None:
+                    break
+                for action in step.actions:
+                    if self._act(action, target_id):
+                        return self.trace
+                    if self.collided:
+                        break
+                if self.collided:
+                    break
+                moved = True
+            if not moved:
+                # No progress towards this sub-goal: never choose it again.
+                self.excluded_xy.append((float(sxy[0]), float(sxy[1])))

@@ -1,0 +1,222 @@
+"""Episodes of the paper's two scenarios, generated per target from a seed.
+
+* ``start`` — the teacher starts where the target is inside its field of view (3.2 m, 40°;
+  random yaw within that) and drives to a random goal. The student starts at a random free
+  pose 3.2 m from the target.
+* ``start_goal`` — the teacher starts where the target is in view, as above, and drives to the
+  student's start: its goal is the student's start, its start the student's goal region.
+
+The student's start is a traversable cell whose centre is 3.2 ± 0.1 m from the target's centre
+(straight-line, as the paper says), from which the target is not yet detected, with a yaw that
+is a multiple of 90° so that its own four moves run along the world grid (then the shortest path
+under its motion model is the 4-connected geodesic). The teacher's trajectory is the any-angle
+shortest path between its start and goal with a pose every ``step_m`` (heading along the path;
+the first pose keeps the start yaw), as a real robot's history would be. Everything flows from
+``SeedSequence([seed, target_id, scenario])``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from connav.config import WorldConfig
+from connav.errors import ConnavError
+from connav.geometry import SE2
+from connav.world.navgrid import NavGrid
+from connav.world.render import Renderer
+from connav.world.scene import Scene
+
+SCENARIOS = ("start", "start_goal")
+_SCENARIO_CODE = {"start": 0, "start_goal": 1}
+
+
+@dataclass(frozen=True)
+class Episode:
+    scenario: str
+    target_id: int
+    seed: int
+    student_start: SE2  # world frame (ground truth; the agent never reads it)
+    teacher_start: SE2
+    teacher_goal: SE2
+    teacher_path: np.ndarray  # (K, 3) world x, y, yaw of the teacher's views
+    goal_cells: np.ndarray  # (G, 2) cells from which the target is detectable
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "scenario": self.scenario,
+            "target_id": self.target_id,
+            "seed": self.seed,
+            "student_start": list(self.student_start.as_tuple()),
+            "teacher_start": list(self.teacher_start.as_tuple()),
+            "teacher_goal": list(self.teacher_goal.as_tuple()),
+            "teacher_views": len(self.teacher_path),
+        }
+
+
+def detectable_cells(
+    nav: NavGrid, renderer: Renderer, target_xyz: np.ndarray, target_id: int, config: WorldConfig
+) -> np.ndarray:
+    """Traversable cells from which the ideal detector fires when the robot faces the target
+    (some ray of the 40° fan at camera height hits it within 1.6 m, horizontally)."""
+    det, cam = config.detector, config.camera
+    gx, gy = nav.grid.cell_centres()
+    d = np.hypot(gx - target_xyz[0], gy - target_xyz[1])
+    cand = np.argwhere(nav.traversable & (d <= det.range_m + 1.0))
+    if len(cand) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    xy = nav.grid.cell_to_world(cand)
+    yaw = np.arctan2(target_xyz[1] - xy[:, 1], target_xyz[0] - xy[:, 0])
+    half = math.radians(det.fov_deg) / 2
+    vfov = 2 * math.atan(math.tan(math.radians(cam.hfov_deg) / 2) * cam.height_px / cam.width_px)
+    az = np.radians(np.arange(-math.degrees(half), math.degrees(half) + 1e-9, 2.0))
+    el = math.radians(cam.pitch_deg) + np.radians(
+        np.arange(-math.degrees(vfov) / 2, math.degrees(vfov) / 2 + 1e-9, 2.0)
+    )
+    a, e = np.meshgrid(az, el)
+    a, e = a.ravel(), e.ravel()
+    ang = yaw[:, None] + a[None, :]
+    dirs = np.stack(
+        [
+            np.cos(e)[None, :] * np.cos(ang),
+            np.cos(e)[None, :] * np.sin(ang),
+            np.broadcast_to(np.sin(e)[None, :], ang.shape),
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
+    eye = np.concatenate([xy, np.full((len(xy), 1), cam.height_m)], axis=1)
+    origins = np.repeat(eye, len(a), axis=0)
+    hits = renderer.cast(origins, dirs)
+    obj = np.where(hits.hit, renderer.face_object[np.maximum(hits.face, 0)], -1)
+    horizontal = hits.distance_m * np.hypot(dirs[:, 0], dirs[:, 1])
+    ok = ((obj == target_id) & (horizontal <= det.range_m)).reshape(len(xy), -1).any(axis=1)
+    return cand[ok]
+
+
+def any_angle_path(nav: NavGrid, start_xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
+    """``(K, 2)`` world points of the any-angle shortest path from start to goal, one per cell
+    move (steepest descent of the goal's any-angle distance field)."""
+    field = nav.distance_field(goal_xy[None], "any")
+    cell = nav.grid.world_to_cell(start_xy[None])[0]
+    if not np.isfinite(field[cell[0], cell[1]]):
+        raise ConnavError("no path between the teacher's start and goal")
+    offs = np.array(
+        [
+            (dr, dc)
+            for dr in range(-2, 3)
+            for dc in range(-2, 3)
+            if (dr, dc) != (0, 0) and math.gcd(abs(dr), abs(dc)) == 1
+        ]
+    )
+    path = [cell]
+    goal_cell = nav.grid.world_to_cell(goal_xy[None])[0]
+    for _ in range(nav.grid.rows * nav.grid.cols):
+        if np.array_equal(path[-1], goal_cell):
+            break
+        nb = path[-1] + offs
+        ok = nav.grid.in_bounds(nb)
+        nb = nb[ok]
+        # The move on a shortest path: the neighbour's distance plus the move's length is
+        # the current cell's distance, so the smallest such sum is the Dijkstra's own step.
+        vals = field[nb[:, 0], nb[:, 1]] + nav.grid.resolution_m * np.hypot(*(nb - path[-1]).T)
+        k = int(np.argmin(vals))
+        if not np.isfinite(vals[k]) or field[nb[k][0], nb[k][1]] >= field[path[-1][0], path[-1][1]]:
+            break
+        path.append(nb[k])
+    return nav.grid.cell_to_world(np.array(path))
+
+
+def resample_path(points_xy: np.ndarray, step_m: float, start_yaw: float) -> np.ndarray:
+    """``(K, 3)`` poses every ``step_m`` along a polyline, heading along it."""
+    seg = np.diff(points_xy, axis=0)
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    s = np.concatenate([[0.0], np.cumsum(length)])
+    if s[-1] <= 0:
+        return np.array([[points_xy[0, 0], points_xy[0, 1], start_yaw]])
+    t = np.arange(0.0, s[-1] + 1e-9, step_m)
+    x = np.interp(t, s, points_xy[:, 0])
+    y = np.interp(t, s, points_xy[:, 1])
+    ahead = np.minimum(t + step_m, s[-1])
+    xa, ya = np.interp(ahead, s, points_xy[:, 0]), np.interp(ahead, s, points_xy[:, 1])
+    yaw = np.arctan2(ya - y, xa - x)
+    yaw[0] = start_yaw
+    if len(yaw) > 1:
+        yaw[-1] = yaw[-2]
+    return np.stack([x, y, yaw], axis=1)
+
+
+def _teacher_start(
+    nav: NavGrid,
+    renderer: Renderer,
+    target_xyz: np.ndarray,
+    target_id: int,
+    rng: np.random.Generator,
+    config: WorldConfig,
+) -> SE2:
+    """A traversable pose 1–3.2 m from the target whose camera sees it inside ±20°."""
+    gx, gy = nav.grid.cell_centres()
+    d = np.hypot(gx - target_xyz[0], gy - target_xyz[1])
+    cand = np.argwhere(nav.traversable & (d >= 1.0) & (d <= config.detector.observe_radius_m))
+    if len(cand) == 0:
+        raise ConnavError(f"target {target_id}: no free cell within 3.2 m")
+    order = rng.permutation(len(cand))
+    half = math.radians(config.detector.fov_deg) / 2
+    for i in order[:200]:
+        xy = nav.grid.cell_to_world(cand[i][None])[0]
+        bearing = math.atan2(target_xyz[1] - xy[1], target_xyz[0] - xy[0])
+        eye = np.array([xy[0], xy[1], config.camera.height_m])
+        v = target_xyz - eye
+        hits = renderer.cast(eye[None], (v / np.linalg.norm(v))[None])
+        if hits.hit[0] and renderer.face_object[hits.face[0]] == target_id:
+            return SE2(float(xy[0]), float(xy[1]), bearing + float(rng.uniform(-half, half)))
+    raise ConnavError(f"target {target_id}: no teacher start sees it")
+
+
+def make_episode(
+    scene: Scene,
+    nav: NavGrid,
+    renderer: Renderer,
+    target_id: int,
+    scenario: str,
+    seed: int,
+    config: WorldConfig | None = None,
+) -> Episode:
+    """The episode of ``(target_id, scenario, seed)``."""
+    cfg = config or WorldConfig()
+    if scenario not in SCENARIOS:
+        raise ConnavError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
+    target = scene.object(target_id)
+    if not target.is_target:
+        raise ConnavError(f"object {target_id} ({target.name}) is not a target")
+    rng = np.random.default_rng([seed, target_id, _SCENARIO_CODE[scenario]])
+    centre = target.centre
+    goal_cells = detectable_cells(nav, renderer, centre, target_id, cfg)
+    if len(goal_cells) == 0:
+        raise ConnavError(f"target {target_id}: no traversable cell can detect it")
+    to_goal = nav.distance_field_cells(goal_cells, "4")
+    gx, gy = nav.grid.cell_centres()
+    d = np.hypot(gx - centre[0], gy - centre[1])
+    goal_mask = np.zeros(nav.grid.shape, dtype=bool)
+    goal_mask[goal_cells[:, 0], goal_cells[:, 1]] = True
+    ring = nav.traversable & (np.abs(d - 3.2) <= 0.1) & np.isfinite(to_goal) & ~goal_mask
+    cand = np.argwhere(ring)
+    if len(cand) == 0:
+        raise ConnavError(f"target {target_id}: no free start 3.2 m from it reaches it")
+    cell = cand[int(rng.integers(len(cand)))]
+    sxy = nav.grid.cell_to_world(cell[None])[0]
+    student = SE2(float(sxy[0]), float(sxy[1]), float(rng.integers(4)) * math.pi / 2)
+    t_start = _teacher_start(nav, renderer, centre, target_id, rng, cfg)
+    if scenario == "start_goal":
+        t_goal = student
+    else:
+        far = np.argwhere(nav.traversable & (nav.distance_field(t_start.xy[None], "any") >= 5.0))
+        if len(far) == 0:
+            far = np.argwhere(nav.traversable)
+        gcell = far[int(rng.integers(len(far)))]
+        gxy = nav.grid.cell_to_world(gcell[None])[0]
+        t_goal = SE2(float(gxy[0]), float(gxy[1]), 0.0)
+    points = any_angle_path(nav, t_start.xy, t_goal.xy)
+    path = resample_path(points, cfg.robot.step_m, t_start.yaw_rad)
+    return Episode(scenario, target_id, seed, student, t_start, t_goal, path, goal_cells)

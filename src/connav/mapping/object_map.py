@@ -1,0 +1,215 @@
+"""The query-based object map: per cell, the likelihood that the target is there, from the
+similarity between the target image and the posed views that cover the cell.
+
+This one estimator serves the student (its own views) and the teacher's proxy (the teacher's
+history). A view *covers* the cells within ``radius_m`` (3.2 m) of it, inside its field of view,
+and not behind the first surface its depth image sees along that bearing (occlusion): a cell is
+covered when its distance is at most the surface range plus ``surface_band_m``.
+
+Estimators (``ObjectMapConfig.estimator``):
+
+* ``"paper"`` — one similarity per view, spread over every covered cell of its 40° wedge, fused as
+  an occupancy-grid update: each view adds the log-odds
+  ``g(s) = clip(gain · ((s − μ) / σ − offset_sd), ±cap)`` to its covered cells, where ``μ, σ``
+  are the mean and spread of the similarities of all views in the map (a per-query
+  calibration). Most views do not show the target, so an average view is evidence *against*
+  the cells it covers: only views ``offset_sd`` spreads above the mean add to them.
+* ``"bearing"`` — one similarity per feature-map column, placed by bearing and depth: the cells
+  within ``surface_band_m`` of the surface seen along a column get that column's ``g(s)``; the
+  cells the view sees through, in front of the surface, get ``−free_evidence`` (the target
+  would have blocked the view). It uses the camera's whole horizontal FOV.
+
+Either takes similarities from ``connav.perception.similarity`` (learned or ``oracle``).
+The map is recomputed from the stored per-view records when read, so the calibration always
+uses every view seen so far; records are sparse (cell index, similarity index).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import expit
+
+from connav.config import CameraConfig
+from connav.errors import ConnavError
+from connav.geometry import SE2, GridSpec, wrap_angle
+from connav.world.render import pinhole_directions
+
+ESTIMATORS = ("paper", "bearing")
+
+
+@dataclass(frozen=True)
+class ObjectMapConfig:
+    estimator: str = "bearing"
+    radius_m: float = 3.2
+    fov_deg: float = 40.0  # the paper's wedge, used by the "paper" estimator
+    surface_band_m: float = 0.35
+    surface_min_z_m: float = 0.05  # depth returns above this height are surfaces, not floor
+    gain: float = 1.0
+    offset_sd: float = 1.0  # similarities this many spreads above the mean are neutral
+    cap: float = 4.0
+    free_evidence: float = 0.3
+
+
+@dataclass(frozen=True)
+class _Record:
+    cells: np.ndarray  # (K,) int64 linear cell indices
+    sim_index: np.ndarray  # (K,) int64 index into sims, or -1 for "seen free"
+    sims: np.ndarray  # (S,) float32 similarities of this view
+
+
+class ObjectMap:
+    """Accumulates posed views and their similarities to one target."""
+
+    def __init__(
+        self, grid: GridSpec, camera: CameraConfig, config: ObjectMapConfig | None = None
+    ) -> None:
+        self.grid = grid
+        self.camera = camera
+        self.config = config or ObjectMapConfig()
+        if self.config.estimator not in ESTIMATORS:
+            raise ConnavError(
+                f"unknown object-map estimator {self.config.estimator!r} "
+                f"(known: {', '.join(ESTIMATORS)})"
+            )
+        self._records: list[_Record] = []
+        self._cache: np.ndarray | None = None
+        dirs = pinhole_directions(camera.width_px, camera.height_px, camera.hfov_deg)
+        self._dirs = dirs.reshape(camera.height_px, camera.width_px, 3)
+        # Azimuth of each pixel column (left = positive), from the unpitched rays.
+        self._col_azimuth = np.arctan2(self._dirs[0, :, 1], self._dirs[0, :, 0])
+        r = self.config.radius_m
+        n = math.ceil(r / grid.resolution_m) + 1
+        d = np.arange(-n, n + 1)
+        dr, dc = np.meshgrid(d, d, indexing="ij")
+        keep = np.hypot(dr, dc) * grid.resolution_m <= r + grid.resolution_m
+        self._offsets = np.stack([dr[keep], dc[keep]], axis=1)
+
+    # ------------------------------------------------------------------ geometry
+    def _horizontal(self, depth_m: np.ndarray) -> np.ndarray:
+        """``(H, W)`` horizontal distance [m] of each pixel's return; ``inf`` for floor
+        returns and no return."""
+        cam = self.camera
+        if depth_m.shape != (cam.height_px, cam.width_px):
+            raise ValueError(f"depth shape {depth_m.shape} does not match the camera")
+        p = math.radians(cam.pitch_deg)
+        axis = self._dirs[:, :, 0]
+        length = np.where(depth_m > 0, depth_m / np.maximum(axis, 1e-6), np.nan)
+        local = self._dirs * length[:, :, None]
+        # Pitch about the camera's y axis: x forward, z up.
+        x = local[:, :, 0] * math.cos(p) - local[:, :, 2] * math.sin(p)
+        z = local[:, :, 0] * math.sin(p) + local[:, :, 2] * math.cos(p) + cam.height_m
+        horizontal = np.hypot(x, local[:, :, 1])
+        surface = (z > self.config.surface_min_z_m) & np.isfinite(horizontal)
+        return np.where(surface, horizontal, np.inf)
+
+    def surface_range(self, depth_m: np.ndarray) -> np.ndarray:
+        """``(W,)`` horizontal distance [m] to the nearest non-floor return in each pixel
+        column (``inf`` where the column sees only floor or nothing)."""
+        return self._horizontal(depth_m).min(axis=0)
+
+    def add_view(self, depth_m: np.ndarray, pose: SE2, similarity: float | np.ndarray) -> None:
+        """Add one view at ``pose`` (map frame) with its similarity: a scalar for ``paper``;
+        for ``bearing`` a ``(w,)`` array per feature column, or ``(h, w)`` per feature cell (the
+        evidence of a column then goes to the depth of its best cell)."""
+        cfg = self.config
+        sims = np.asarray(similarity, dtype=np.float32)
+        if not np.all(np.isfinite(sims)):
+            raise ValueError("similarities must be finite")
+        horizontal = self._horizontal(depth_m)
+        rng_col = horizontal.min(axis=0)
+        origin = self.grid.world_to_cell(pose.xy[None])[0]
+        cells = origin + self._offsets
+        cells = cells[self.grid.in_bounds(cells)]
+        rel = self.grid.cell_to_world(cells) - pose.xy
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        bearing = np.asarray(wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - pose.yaw_rad))
+        half = (
+            math.radians(cfg.fov_deg) / 2
+            if cfg.estimator == "paper"
+            else float(self._col_azimuth[0])
+        )
+        inside = (np.abs(bearing) <= half) & (dist <= cfg.radius_m)
+        cells, dist, bearing = cells[inside], dist[inside], bearing[inside]
+        # Pixel column of each cell's bearing (azimuth falls from left to right).
+        col = np.searchsorted(-self._col_azimuth, -bearing).clip(0, self.camera.width_px - 1)
+        surf = np.minimum(rng_col[col], cfg.radius_m)
+        if cfg.estimator == "paper":
+            covered = dist <= surf + cfg.surface_band_m
+            cells = cells[covered]
+            sim_index = np.zeros(len(cells), dtype=np.int64)
+            flat_sims = np.array([float(sims.max())], dtype=np.float32)
+        else:
+            grid_sims = np.atleast_2d(sims) if sims.ndim <= 1 else sims
+            if sims.ndim == 0:
+                grid_sims = np.full((1, 1), float(sims), dtype=np.float32)
+            h, w = grid_sims.shape
+            best_row = np.argmax(grid_sims, axis=0)  # (w,)
+            flat_sims = grid_sims[best_row, np.arange(w)]
+            # Depth of each column's best cell: the median surface range inside its block.
+            rows = np.linspace(0, self.camera.height_px, h + 1).round().astype(int)
+            cols = np.linspace(0, self.camera.width_px, w + 1).round().astype(int)
+            place = np.empty(w)
+            for j in range(w):
+                block = horizontal[rows[best_row[j]] : rows[best_row[j] + 1], cols[j] : cols[j + 1]]
+                finite = block[np.isfinite(block)]
+                place[j] = np.median(finite) if len(finite) else np.inf
+            feat_col = (col * w) // self.camera.width_px
+            target_range = np.minimum(place[feat_col], cfg.radius_m)
+            at_target = np.abs(dist - target_range) <= cfg.surface_band_m
+            seen_free = dist < surf - cfg.surface_band_m
+            keep = at_target | seen_free
+            cells = cells[keep]
+            sim_index = np.where(at_target[keep], feat_col[keep], -1).astype(np.int64)
+        linear = cells[:, 0] * self.grid.cols + cells[:, 1]
+        self._records.append(_Record(linear.astype(np.int64), sim_index, flat_sims))
+        self._cache = None
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def n_views(self) -> int:
+        return len(self._records)
+
+    def logodds(self) -> np.ndarray:
+        """``grid.shape`` float32 summed log-odds (0 where no view covered a cell)."""
+        if self._cache is not None:
+            return self._cache
+        cfg = self.config
+        size = self.grid.rows * self.grid.cols
+        out: np.ndarray = np.zeros(size, dtype=np.float64)
+        if self._records:
+            all_sims = np.concatenate([r.sims for r in self._records]).astype(np.float64)
+            mu = float(all_sims.mean())
+            sd = float(all_sims.std()) if len(all_sims) > 1 else 0.0
+            sd = sd if sd > 1e-9 else 1.0
+            cells = np.concatenate([r.cells for r in self._records])
+            ev = []
+            for r in self._records:
+                g = np.clip(cfg.gain * ((r.sims - mu) / sd - cfg.offset_sd), -cfg.cap, cfg.cap)
+                ev.append(
+                    np.where(r.sim_index >= 0, g[np.maximum(r.sim_index, 0)], -cfg.free_evidence)
+                )
+            out = np.bincount(cells, weights=np.concatenate(ev), minlength=size)
+        self._cache = out.reshape(self.grid.shape).astype(np.float32)
+        return self._cache
+
+    def probability(self) -> np.ndarray:
+        """The primary channel: ``sigmoid(logodds)`` in [0, 1]; 0.5 where nothing is known."""
+        return expit(self.logodds()).astype(np.float32)
+
+    def covered(self) -> np.ndarray:
+        """Cells that at least one view covered."""
+        mask = np.zeros(self.grid.rows * self.grid.cols, dtype=bool)
+        for r in self._records:
+            mask[r.cells] = True
+        return mask.reshape(self.grid.shape)
+
+    def best_cell(self) -> tuple[int, int] | None:
+        """The covered cell of highest log-odds, or None before any view."""
+        if not self._records:
+            return None
+        lo = np.where(self.covered(), self.logodds(), -np.inf)
+        r, c = np.unravel_index(int(np.argmax(lo)), lo.shape)
+        return (int(r), int(c))
