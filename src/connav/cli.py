@@ -29,6 +29,8 @@ app = typer.Typer(
 )
 scene_app = typer.Typer(no_args_is_help=True, help="Generate, import, render and draw scenes.")
 app.add_typer(scene_app, name="scene")
+episode_app = typer.Typer(no_args_is_help=True, help="Run object-navigation episodes.")
+app.add_typer(episode_app, name="episode")
 
 
 def parse_pose(text: str) -> SE2:
@@ -191,6 +193,99 @@ def retrieval(
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(json.dumps({"backbone": DEFAULT_BACKBONE, "size_px": size, **res.as_dict()}))
+
+
+@episode_app.command("run")
+def episode_run(
+    scene: Annotated[Path, typer.Option(help="Scene folder.")],
+    target: Annotated[int, typer.Option(help="Target object id.")],
+    scenario: Annotated[str, typer.Option(help="start | start_goal")],
+    method: Annotated[str, typer.Option(help="wo_merge | frontier")],
+    out: Annotated[Path, typer.Option(help="Output folder (metrics.json, episode.png).")],
+    seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
+    gif: Annotated[bool, typer.Option(help="Also write episode.gif of the run.")] = False,
+    start: Annotated[
+        str | None, typer.Option(help="Student start X,Y,YAW (world) instead of the generated one.")
+    ] = None,
+) -> None:
+    """Run one episode; write metrics.json and episode.png."""
+    from connav import viz
+    from connav.eval.episode import METHODS, EpisodeRunner
+    from connav.fileio import atomic_write_many
+    from connav.world.scene import Scene
+
+    try:
+        if method not in METHODS:
+            raise ConnavError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+        if scenario not in ("start", "start_goal"):
+            raise ConnavError(f"unknown scenario {scenario!r} (known: start, start_goal)")
+        start_pose = parse_pose(start) if start is not None else None
+        runner = EpisodeRunner(Scene.load(scene))
+        res = runner.run(target, scenario, method, seed, student_start=start_pose)
+        st, tr, ep = res.student, res.trace, res.episode
+        target_own = ep.student_start.inverse().apply(runner.scene.object(target).centre[:2])
+        fig = viz.episode_figure(
+            st.grid,
+            st.occupancy.occupied,
+            st.occupancy.free,
+            st.object_map.logodds(),
+            np.array(tr.poses_own),
+            np.array(tr.subgoals_own).reshape(-1, 2),
+            target_own,
+            f"target {target} · {scenario} · {method} · {tr.end_reason} · "
+            f"SPL {res.metrics.spl:.2f}",
+        )
+        out.mkdir(parents=True, exist_ok=True)
+        viz.save_figure(fig, out / "episode.png")
+        if gif:
+            viz.save_gif(runner.sim, ep.student_start, tr.poses_own, out / "episode.gif")
+        text = json.dumps({**res.record(), "episode": ep.to_json()}, indent=1) + "\n"
+        atomic_write_many({out / "metrics.json": text.encode()})
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps(res.record()))
+
+
+@episode_app.command("batch")
+def episode_batch(
+    scene: Annotated[Path, typer.Option(help="Scene folder.")],
+    out: Annotated[Path, typer.Option(help="Output JSON-lines file.")],
+    scenarios: Annotated[str, typer.Option(help="Comma-separated scenarios.")] = "start,start_goal",
+    methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "wo_merge,frontier",
+    targets: Annotated[str, typer.Option(help="'all' or comma-separated target ids.")] = "all",
+    seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
+    workers: Annotated[int, typer.Option(help="Processes (default: all cores).")] = 0,
+) -> None:
+    """Run every (target, scenario, method) episode of a scene; print the summary."""
+    from connav.eval.batch import run_batch, summarise
+    from connav.eval.episode import METHODS
+    from connav.world.scene import Scene
+
+    try:
+        sc = [s.strip() for s in scenarios.split(",") if s.strip()]
+        me = [m.strip() for m in methods.split(",") if m.strip()]
+        for s in sc:
+            if s not in ("start", "start_goal"):
+                raise ConnavError(f"unknown scenario {s!r} (known: start, start_goal)")
+        for m in me:
+            if m not in METHODS:
+                raise ConnavError(f"unknown method {m!r} (known: {', '.join(METHODS)})")
+        sc_obj = Scene.load(scene)
+        if targets == "all":
+            ids = [o.id for o in sc_obj.targets]
+        else:
+            try:
+                ids = [int(t) for t in targets.split(",")]
+            except ValueError as exc:
+                raise ConnavError(f"targets must be 'all' or ids, got {targets!r}") from exc
+            for t in ids:
+                if not sc_obj.object(t).is_target:
+                    raise ConnavError(f"object {t} is not a target")
+        rows = run_batch(scene, ids, sc, me, seed, out, workers or None)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    for row in summarise(rows):
+        typer.echo(json.dumps(row))
 
 
 @app.command("bench")

@@ -155,3 +155,32 @@ def episode_figure(
     axes[1].set_title("student's object map")
     fig.suptitle(title)
     return fig
+
+
+def save_gif(
+    sim: object,
+    start_world: object,
+    poses_own: list[tuple[float, float, float]],
+    path: str | Path,
+    every: int = 2,
+) -> None:
+    """An animated GIF of the robot's camera along its run (every ``every``-th pose)."""
+    import io
+
+    from PIL import Image
+
+    from connav.geometry import SE2
+    from connav.world.sim import IndoorSim
+
+    assert isinstance(sim, IndoorSim) and isinstance(start_world, SE2)
+    frames = []
+    for pose in poses_own[::every]:
+        world = start_world @ SE2(*pose)
+        frames.append(Image.fromarray(sim.renderer.render(world, sim.config.camera).rgb))
+    if not frames:
+        return
+    buf = io.BytesIO()
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=120, loop=0)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_many({p: buf.getvalue()})

@@ -25,7 +25,7 @@ import numpy as np
 from connav.config import WorldConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2
-from connav.world.navgrid import NavGrid
+from connav.world.navgrid import NavGrid, move_passes
 from connav.world.render import Renderer
 from connav.world.scene import Scene
 
@@ -110,13 +110,25 @@ def any_angle_path(nav: NavGrid, start_xy: np.ndarray, goal_xy: np.ndarray) -> n
             if (dr, dc) != (0, 0) and math.gcd(abs(dr), abs(dc)) == 1
         ]
     )
+    passes = [move_passes(int(dr), int(dc)) for dr, dc in offs]
+
+    def allowed(at: np.ndarray) -> np.ndarray:
+        """Moves from ``at`` that cut no corner: the cells they pass through are free."""
+        ok = np.ones(len(offs), dtype=bool)
+        for k, cells in enumerate(passes):
+            for pr, pc in cells:
+                r, c = at[0] + pr, at[1] + pc
+                inside = 0 <= r < nav.grid.rows and 0 <= c < nav.grid.cols
+                ok[k] &= bool(inside and nav.traversable[r, c])
+        return ok
+
     path = [cell]
     goal_cell = nav.grid.world_to_cell(goal_xy[None])[0]
     for _ in range(nav.grid.rows * nav.grid.cols):
         if np.array_equal(path[-1], goal_cell):
             break
         nb = path[-1] + offs
-        ok = nav.grid.in_bounds(nb)
+        ok = nav.grid.in_bounds(nb) & allowed(path[-1])
         nb = nb[ok]
         # The move on a shortest path: the neighbour's distance plus the move's length is
         # the current cell's distance, so the smallest such sum is the Dijkstra's own step.

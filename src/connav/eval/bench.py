@@ -122,7 +122,54 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
         results.append(
             _result(f"embed one view {px}x{px} (efficientnet_lite0, batch 32)", per_view)
         )
+    results.extend(_navigation_benchmarks(scene, quick))
     return results
+
+
+def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
+    """Object-map update, one global-planning step and whole episodes on ``scene``."""
+    from connav.agent import AgentConfig
+    from connav.eval.episode import EpisodeRunner
+    from connav.perception.similarity import cell_similarity
+    from connav.world.scene import Scene
+
+    assert isinstance(scene, Scene)
+    runner = EpisodeRunner(scene)
+    targets = [o.id for o in scene.targets][: 3 if quick else 8]
+    # A student map from a real run, to plan on.
+    probe = runner.run(targets[0], "start", "wo_merge", 0, AgentConfig(max_steps=120))
+    student = probe.student
+    pose = student.trace.poses_own[-1]
+    inp = student.planner_input(np.array(pose[:2]))
+    rng = np.random.default_rng(0)
+    out = [
+        _result(
+            "one global-planning step (info_gain)",
+            time_it(lambda: student.planner.choose(inp, rng), 10 if quick else 30),
+            f"{int(inp.free.sum())} known free cells on a {inp.grid.rows}x{inp.grid.cols} map",
+        )
+    ]
+    sim = runner.sim
+    view = sim.observe()
+    te = runner.target_embedding(targets[0])
+    fm = runner.backbone.feature_map(view.rgb)
+    sims = cell_similarity(te, fm)[0]
+
+    def update() -> None:
+        student.object_map.add_view(view.depth_m, view.pose, sims)
+        student.object_map.logodds()
+
+    out.append(
+        _result(
+            "object-map update per view (bearing) + read",
+            time_it(update, 10 if quick else 30),
+            f"map of {student.object_map.n_views} views",
+        )
+    )
+    for method in ("wo_merge", "frontier"):
+        times = [runner.run(t, "start", method, 0).wall_s * 1000.0 for t in targets]
+        out.append(_result(f"one episode end to end ({method}, scenario start)", times))
+    return out
 
 
 def format_table(results: list[BenchResult]) -> str:

@@ -27,8 +27,8 @@ from connav.geometry import SE2
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
 from connav.perception.backbones import Backbone
 from connav.perception.similarity import (
-    column_similarity,
-    oracle_column_similarity,
+    cell_similarity,
+    oracle_cell_similarity,
     oracle_view_similarity,
     view_similarity,
 )
@@ -104,9 +104,9 @@ def evaluate_object_maps(
         labels = frac >= 0.003
         sims = {
             ("paper", "learned"): view_similarity(t_emb, emb),
-            ("bearing", "learned"): column_similarity(t_emb, fm),
+            ("bearing", "learned"): cell_similarity(t_emb, fm),
             ("paper", "oracle"): oracle_view_similarity(oid, obj.id),
-            ("bearing", "oracle"): oracle_column_similarity(oid, obj.id, fm.shape[-1]),
+            ("bearing", "oracle"): oracle_cell_similarity(oid, obj.id, fm.shape[-2], fm.shape[-1]),
         }
         erased_sims: dict[tuple[str, str], np.ndarray] = {}
         erased_depth = depth
@@ -127,11 +127,11 @@ def evaluate_object_maps(
             erased_depth = np.stack([v.depth_m for v in hidden])
             erased_sims = {
                 ("paper", "learned"): view_similarity(t_emb, backbone.embed(hrgb)),
-                ("bearing", "learned"): column_similarity(t_emb, backbone.feature_map(hrgb)),
+                ("bearing", "learned"): cell_similarity(t_emb, backbone.feature_map(hrgb)),
             }
         for key, score in scores.items():
             s = sims[key]
-            per_view = s if s.ndim == 1 else s.max(axis=1)
+            per_view = s if s.ndim == 1 else s.reshape(len(s), -1).max(axis=1)
             score.aucs.append(auc(per_view, labels))
             score.errors_m.append(
                 _best_error(

@@ -78,8 +78,6 @@ class ObjectMap:
         self._cache: np.ndarray | None = None
         dirs = pinhole_directions(camera.width_px, camera.height_px, camera.hfov_deg)
         self._dirs = dirs.reshape(camera.height_px, camera.width_px, 3)
-        # Azimuth of each pixel column (left = positive), from the unpitched rays.
-        self._col_azimuth = np.arctan2(self._dirs[0, :, 1], self._dirs[0, :, 0])
         r = self.config.radius_m
         n = math.ceil(r / grid.resolution_m) + 1
         d = np.arange(-n, n + 1)
@@ -126,15 +124,15 @@ class ObjectMap:
         rel = self.grid.cell_to_world(cells) - pose.xy
         dist = np.hypot(rel[:, 0], rel[:, 1])
         bearing = np.asarray(wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - pose.yaw_rad))
-        half = (
-            math.radians(cfg.fov_deg) / 2
-            if cfg.estimator == "paper"
-            else float(self._col_azimuth[0])
-        )
-        inside = (np.abs(bearing) <= half) & (dist <= cfg.radius_m)
+        bearing = np.where(dist < 1e-6, 0.0, bearing)  # the view's own cell: straight ahead
+        half_hfov = math.radians(self.camera.hfov_deg) / 2
+        half = math.radians(cfg.fov_deg) / 2 if cfg.estimator == "paper" else half_hfov
+        inside = (np.abs(bearing) <= half + 1e-9) & (dist <= cfg.radius_m + 1e-9)
         cells, dist, bearing = cells[inside], dist[inside], bearing[inside]
-        # Pixel column of each cell's bearing (azimuth falls from left to right).
-        col = np.searchsorted(-self._col_azimuth, -bearing).clip(0, self.camera.width_px - 1)
+        # The pixel column each cell's bearing falls in (left of the image = positive bearing).
+        w_px = self.camera.width_px
+        focal = 0.5 * w_px / math.tan(half_hfov)
+        col = np.floor(0.5 * w_px - focal * np.tan(bearing)).astype(np.int64).clip(0, w_px - 1)
         surf = np.minimum(rng_col[col], cfg.radius_m)
         if cfg.estimator == "paper":
             covered = dist <= surf + cfg.surface_band_m

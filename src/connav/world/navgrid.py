@@ -36,7 +36,7 @@ _MOVES = {
 }
 
 
-def _passes(dr: int, dc: int) -> list[tuple[int, int]]:
+def move_passes(dr: int, dc: int) -> list[tuple[int, int]]:
     """Cells (offsets) a straight move of ``(dr, dc)`` passes through besides its ends."""
     if abs(dr) + abs(dc) <= 1:
         return []
@@ -202,7 +202,7 @@ class NavGrid:
             c0, c1 = max(0, -dc), cols - max(0, dc)
             ok[r0:r1, c0:c1] = trav[r0:r1, c0:c1] & trav[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
             # A long move may not cut a corner: the cells it passes through must be free.
-            for pr, pc in _passes(dr, dc):
+            for pr, pc in move_passes(dr, dc):
                 ok[r0:r1, c0:c1] &= trav[r0 + pr : r1 + pr, c0 + pc : c1 + pc]
             r, c = np.nonzero(ok)
             src.append(index[r, c])

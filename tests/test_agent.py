@@ -1,0 +1,159 @@
+"""The student's loop end to end on a generated house: success, determinism, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from connav.agent import AgentConfig
+from connav.cli import app
+from connav.errors import ConnavError
+from connav.eval.episode import EpisodeRunner
+from connav.world.scene import Scene
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def runner(house) -> EpisodeRunner:  # type: ignore[no-untyped-def]
+    return EpisodeRunner(house.scene, house.config)
+
+
+def test_two_same_seed_rollouts_are_identical(runner: EpisodeRunner) -> None:
+    target = runner.scene.targets[0].id
+    cfg = AgentConfig(max_steps=60)
+    a = runner.run(target, "start", "wo_merge", 3, cfg)
+    b = runner.run(target, "start", "wo_merge", 3, cfg)
+    assert a.metrics == b.metrics
+    assert a.trace.positions_world == b.trace.positions_world
+    assert a.trace.subgoals_own == b.trace.subgoals_own
+    np.testing.assert_array_equal(a.student.object_map.logodds(), b.student.object_map.logodds())
+
+
+def test_frontier_baseline_is_seeded(runner: EpisodeRunner) -> None:
+    target = runner.scene.targets[1].id
+    cfg = AgentConfig(max_steps=80)
+    a = runner.run(target, "start", "frontier", 5, cfg)
+    b = runner.run(target, "start", "frontier", 5, cfg)
+    assert a.trace.positions_world == b.trace.positions_world
+
+
+def test_metrics_are_consistent_with_the_trace(runner: EpisodeRunner) -> None:
+    target = runner.scene.targets[2].id
+    res = runner.run(target, "start_goal", "wo_merge", 0, AgentConfig(max_steps=200))
+    m = res.metrics
+    xy = np.asarray(res.trace.positions_world)
+    assert m.path_length_m == pytest.approx(float(np.sum(np.hypot(*np.diff(xy, axis=0).T))))
+    assert m.steps == res.trace.steps <= 200
+    assert 0.0 <= m.spl <= 1.0 and 0.0 <= m.soft_spl <= 1.0
+    if m.success:
+        assert res.trace.end_reason == "detected" and m.spl > 0
+        # The robot is where the detector fired: within detection range of the target.
+        c = runner.scene.object(target).centre
+        assert np.hypot(xy[-1, 0] - c[0], xy[-1, 1] - c[1]) <= 1.6 + 1.0
+    else:
+        assert m.spl == 0.0
+
+
+def test_a_start_facing_the_target_succeeds_at_once(runner: EpisodeRunner) -> None:
+    target = runner.scene.targets[3]
+    ep = runner.run(target.id, "start", "frontier", 0, AgentConfig(max_steps=1)).episode
+    cell = ep.goal_cells[0]
+    xy = runner.sim.nav.grid.cell_to_world(cell[None])[0]
+    c = target.centre
+    from connav.geometry import SE2
+
+    start = SE2(float(xy[0]), float(xy[1]), float(np.arctan2(c[1] - xy[1], c[0] - xy[0])))
+    res = runner.run(target.id, "start", "frontier", 0, AgentConfig(max_steps=5), start)
+    assert res.metrics.success and res.trace.steps == 0 and res.metrics.spl == 1.0
+
+
+def test_unknown_method_and_wall_start_are_refused(runner: EpisodeRunner) -> None:
+    from connav.geometry import SE2
+
+    target = runner.scene.targets[0].id
+    with pytest.raises(ConnavError, match="unknown method"):
+        runner.run(target, "start", "teleport", 0)
+    with pytest.raises(ConnavError, match="unknown scenario"):
+        runner.run(target, "nowhere", "wo_merge", 0)
+    room = runner.scene.rooms[0]
+    with pytest.raises(ConnavError, match=r"inside a wall|not on free floor"):
+        runner.run(target, "start", "wo_merge", 0, student_start=SE2(room.x_min + 0.05, 1.0, 0))
+
+
+def test_cli_episode_run_writes_metrics_and_picture(tmp_path: Path, house) -> None:  # type: ignore[no-untyped-def]
+    scene_dir = tmp_path / "scene"
+    house.scene.save(scene_dir)
+    out = tmp_path / "ep"
+    target = house.scene.targets[4].id
+    res = CliRunner().invoke(
+        app,
+        [
+            "episode",
+            "run",
+            "--scene",
+            str(scene_dir),
+            "--target",
+            str(target),
+            "--scenario",
+            "start",
+            "--method",
+            "frontier",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["target_id"] == target and metrics["method"] == "frontier"
+    assert set(metrics) >= {
+        "success",
+        "spl",
+        "spl_geodesic",
+        "soft_spl",
+        "distance_to_goal",
+        "path_length_m",
+        "steps",
+    }
+    assert (out / "episode.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--target", "99999"], "unknown object id"),
+        (["--method", "teleport"], "unknown method"),
+        (["--scenario", "elsewhere"], "unknown scenario"),
+        (["--start", "0.05,0.05,0"], "outside the house|inside a wall|not on free floor"),
+    ],
+)
+def test_cli_episode_run_bad_input(tmp_path: Path, house, args: list[str], message: str) -> None:  # type: ignore[no-untyped-def]
+    scene_dir = tmp_path / "scene"
+    house.scene.save(scene_dir)
+    base = {
+        "--target": str(house.scene.targets[0].id),
+        "--scenario": "start",
+        "--method": "wo_merge",
+    }
+    for k, v in zip(args[::2], args[1::2]):
+        base[k] = v
+    flat = [x for kv in base.items() for x in kv]
+    out = tmp_path / "ep"
+    res = CliRunner().invoke(
+        app, ["episode", "run", "--scene", str(scene_dir), "--out", str(out), *flat]
+    )
+    assert res.exit_code == 1
+    import re
+
+    assert re.search(message, res.output), res.output
+    assert not out.exists()
+
+
+def test_scene_fixture_is_a_scene(house) -> None:  # type: ignore[no-untyped-def]
+    assert isinstance(house.scene, Scene)
