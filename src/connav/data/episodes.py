@@ -28,6 +28,7 @@ from connav.geometry import SE2
 from connav.world.navgrid import NavGrid, move_passes
 from connav.world.render import Renderer
 from connav.world.scene import Scene
+from connav.world.sim import detector_fan
 
 SCENARIOS = ("start", "start_goal")
 _SCENARIO_CODE = {"start": 0, "start_goal": 1}
@@ -69,25 +70,18 @@ def detectable_cells(
         return np.zeros((0, 2), dtype=np.int64)
     xy = nav.grid.cell_to_world(cand)
     yaw = np.arctan2(target_xyz[1] - xy[:, 1], target_xyz[0] - xy[:, 0])
-    half = math.radians(det.fov_deg) / 2
-    vfov = 2 * math.atan(math.tan(math.radians(cam.hfov_deg) / 2) * cam.height_px / cam.width_px)
-    az = np.radians(np.arange(-math.degrees(half), math.degrees(half) + 1e-9, 2.0))
-    el = math.radians(cam.pitch_deg) + np.radians(
-        np.arange(-math.degrees(vfov) / 2, math.degrees(vfov) / 2 + 1e-9, 2.0)
-    )
-    a, e = np.meshgrid(az, el)
-    a, e = a.ravel(), e.ravel()
-    ang = yaw[:, None] + a[None, :]
+    fan = detector_fan(config, step_deg=2.0)  # robot frame
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     dirs = np.stack(
         [
-            np.cos(e)[None, :] * np.cos(ang),
-            np.cos(e)[None, :] * np.sin(ang),
-            np.broadcast_to(np.sin(e)[None, :], ang.shape),
+            c * fan[None, :, 0] - s * fan[None, :, 1],
+            s * fan[None, :, 0] + c * fan[None, :, 1],
+            np.broadcast_to(fan[None, :, 2], c.shape[:1] + fan.shape[:1]),
         ],
         axis=-1,
     ).reshape(-1, 3)
     eye = np.concatenate([xy, np.full((len(xy), 1), cam.height_m)], axis=1)
-    origins = np.repeat(eye, len(a), axis=0)
+    origins = np.repeat(eye, len(fan), axis=0)
     hits = renderer.cast(origins, dirs)
     obj = np.where(hits.hit, renderer.face_object[np.maximum(hits.face, 0)], -1)
     horizontal = hits.distance_m * np.hypot(dirs[:, 0], dirs[:, 1])

@@ -111,18 +111,7 @@ def evaluate_object_maps(
         erased_sims: dict[tuple[str, str], np.ndarray] = {}
         erased_depth = depth
         if control:
-            hidden = [
-                renderer.render_look(
-                    np.array([p.x_m, p.y_m, cam.height_m]),
-                    p.yaw_rad,
-                    np.radians(cam.pitch_deg),
-                    cam.width_px,
-                    cam.height_px,
-                    cam.hfov_deg,
-                    hide_object=obj.id,
-                )
-                for p in poses
-            ]
+            hidden = [renderer.render(p, cam, hide_object=obj.id) for p in poses]
             hrgb = np.stack([v.rgb for v in hidden])
             erased_depth = np.stack([v.depth_m for v in hidden])
             erased_sims = {

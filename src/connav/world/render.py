@@ -234,17 +234,6 @@ class Renderer:
         out = texel * (colour * gain[:, None]) + 0.5
         return np.clip(out, 0, 255).astype(np.uint8)
 
-    def camera_rays(self, pose_world: SE2, camera: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
-        """Origins and unit directions ``(H*W, 3)`` of a camera on a robot at ``pose_world``."""
-        return self.look_rays(
-            np.array([pose_world.x_m, pose_world.y_m, camera.height_m]),
-            pose_world.yaw_rad,
-            math.radians(camera.pitch_deg),
-            camera.width_px,
-            camera.height_px,
-            camera.hfov_deg,
-        )
-
     def _local_rays(self, width_px: int, height_px: int, hfov_deg: float) -> np.ndarray:
         key = (width_px, height_px, float(hfov_deg))
         local = self._ray_cache.get(key)
@@ -273,8 +262,9 @@ class Renderer:
         origins = np.broadcast_to(np.asarray(eye, dtype=np.float32), dirs.shape)
         return origins, dirs
 
-    def render(self, pose_world: SE2, camera: CameraConfig) -> View:
-        """RGB, depth and object ids of the robot camera at ``pose_world``."""
+    def render(self, pose_world: SE2, camera: CameraConfig, hide_object: int | None = None) -> View:
+        """RGB, depth and object ids of the robot camera at ``pose_world`` (see
+        :meth:`render_look` for ``hide_object``)."""
         return self.render_look(
             np.array([pose_world.x_m, pose_world.y_m, camera.height_m]),
             pose_world.yaw_rad,
@@ -282,6 +272,7 @@ class Renderer:
             camera.width_px,
             camera.height_px,
             camera.hfov_deg,
+            hide_object=hide_object,
         )
 
     def render_look(

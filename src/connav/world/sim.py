@@ -88,7 +88,7 @@ class IndoorSim(Simulator):
         self.nav = nav or NavGrid.from_scene(scene, self.config.robot, self.config.map.resolution_m)
         self._pose_world: SE2 | None = None
         self._start_world: SE2 | None = None
-        self._detector_dirs = self._detector_fan()
+        self._detector_dirs = detector_fan(self.config).astype(np.float32)
 
     # ------------------------------------------------------------------ ground truth
     def true_pose_world(self) -> SE2:
@@ -143,18 +143,17 @@ class IndoorSim(Simulator):
         view = self.renderer.render(self.true_pose_world(), self.config.camera)
         return Observation(view.rgb, view.depth_m, self.pose_in_own_frame(), collided)
 
-    def _detector_fan(self) -> np.ndarray:
-        """Unit directions (robot frame) every 1° over the detector FOV and camera VFOV."""
-        cam, det = self.config.camera, self.config.detector
-        half_h = math.radians(det.fov_deg) / 2
-        vfov = 2 * math.atan(
-            math.tan(math.radians(cam.hfov_deg) / 2) * cam.height_px / cam.width_px
-        )
-        pitch = math.radians(cam.pitch_deg)
-        az = np.radians(np.arange(-math.degrees(half_h), math.degrees(half_h) + 1e-9, 1.0))
-        el = pitch + np.radians(
-            np.arange(-math.degrees(vfov) / 2, math.degrees(vfov) / 2 + 1e-9, 1.0)
-        )
-        a, e = np.meshgrid(az, el)
-        d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
-        return d.reshape(-1, 3).astype(np.float32)
+
+def detector_fan(config: WorldConfig, step_deg: float = 1.0) -> np.ndarray:
+    """Unit ray directions ``(K, 3)`` in the robot frame, every ``step_deg`` over the detector's
+    horizontal FOV and the camera's vertical FOV (about the camera's pitch)."""
+    cam, det = config.camera, config.detector
+    half_h = det.fov_deg / 2
+    vfov = math.degrees(
+        2 * math.atan(math.tan(math.radians(cam.hfov_deg) / 2) * cam.height_px / cam.width_px)
+    )
+    az = np.radians(np.arange(-half_h, half_h + 1e-9, step_deg))
+    el = math.radians(cam.pitch_deg) + np.radians(np.arange(-vfov / 2, vfov / 2 + 1e-9, step_deg))
+    a, e = np.meshgrid(az, el)
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+    return d.reshape(-1, 3)

@@ -1,0 +1,39 @@
+"""The object-map measurement on teacher-style trajectories: the geometry is held by the
+oracle similarity (ground truth), which must put the best cell near the target."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from connav.eval.object_map_eval import auc, evaluate_object_maps
+from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+
+pytestmark = pytest.mark.slow
+
+
+def test_auc_by_hand() -> None:
+    assert auc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])) == pytest.approx(0.75)
+    assert np.isnan(auc(np.array([0.1, 0.2]), np.array([1, 1])))
+
+
+def test_oracle_bearing_map_finds_the_targets(house) -> None:  # type: ignore[no-untyped-def]
+    ids = [o.id for o in house.scene.targets[:8]]
+    scores = evaluate_object_maps(
+        house.scene,
+        make_backbone(DEFAULT_BACKBONE),
+        0,
+        house.config,
+        configs=[("bearing", "oracle"), ("bearing", "learned")],
+        target_ids=ids,
+    )
+    by = {(s.estimator, s.similarity): s.summary() for s in scores}
+    oracle = by[("bearing", "oracle")]
+    assert oracle["targets"] == 8
+    assert oracle["auc"] == pytest.approx(1.0)
+    # Ground-truth similarity placed by bearing and depth: the best cell lies within 1 m of
+    # the target for most targets (95 % over all 106 of house 0, docs/object_map.md).
+    assert oracle["within_1m"] >= 0.75, oracle
+    learned = by[("bearing", "learned")]
+    # The control: with the target erased from the views, the map does not find it.
+    assert learned["within_1m_erased"] <= 0.25, learned
