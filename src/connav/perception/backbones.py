@@ -21,7 +21,7 @@ import abc
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, ClassVar, TypeAlias, TypeVar, cast
+from typing import Any, ClassVar, TypeAlias, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from connav.errors import ConnavError
+from connav.registry import Registry
 
 __all__ = [
     "BACKBONES",
@@ -45,46 +46,7 @@ __all__ = [
 #: Registry name of the backbone used when none is asked for.
 DEFAULT_BACKBONE = "efficientnet_lite0"
 
-#: Registry: backbone name -> class. Filled by :func:`register_backbone`.
-BACKBONES: dict[str, type[Backbone]] = {}
-
-_B = TypeVar("_B", bound="type[Backbone]")
-
 WeightsPath: TypeAlias = str | os.PathLike[str]
-
-
-def register_backbone(name: str) -> Callable[[_B], _B]:
-    """Class decorator that adds a :class:`Backbone` subclass to :data:`BACKBONES` as ``name``.
-
-    Sets ``cls.name = name``. Raises ``TypeError`` if the decorated object is not a
-    ``Backbone`` subclass and ``ValueError`` if ``name`` is already registered.
-    """
-
-    def decorate(cls: _B) -> _B:
-        if not (isinstance(cls, type) and issubclass(cls, Backbone)):
-            raise TypeError(f"register_backbone({name!r}): {cls!r} is not a Backbone subclass")
-        if name in BACKBONES:
-            raise ValueError(
-                f"backbone name {name!r} is already registered (by {BACKBONES[name].__name__})"
-            )
-        cls.name = name
-        BACKBONES[name] = cls
-        return cls
-
-    return decorate
-
-
-def make_backbone(name: str, **kwargs: Any) -> Backbone:
-    """Build the backbone registered as ``name``, passing ``kwargs`` to its constructor.
-
-    Raises :class:`ConnavError` listing the known names if ``name`` is not registered.
-    """
-    try:
-        cls = BACKBONES[name]
-    except KeyError:
-        known = ", ".join(sorted(BACKBONES)) or "(none)"
-        raise ConnavError(f"unknown backbone {name!r}; known backbones: {known}") from None
-    return cls(**kwargs)
 
 
 class Backbone(abc.ABC):
@@ -236,6 +198,20 @@ class Backbone(abc.ABC):
 
 # --------------------------------------------------------------------------------------------
 # EfficientNet-Lite0
+
+
+# The registry: backbone name -> class (``register_backbone`` fills it).
+_REGISTRY: Registry[Backbone] = Registry(Backbone, "backbone")
+BACKBONES = _REGISTRY.classes
+register_backbone = _REGISTRY.register
+
+
+def make_backbone(name: str, **kwargs: Any) -> Backbone:
+    """Build the backbone registered as ``name``, passing ``kwargs`` to its constructor.
+
+    Raises :class:`ConnavError` listing the known names if ``name`` is not registered.
+    """
+    return _REGISTRY.make(name, **kwargs)
 
 
 @register_backbone("efficientnet_lite0")

@@ -34,17 +34,16 @@ from __future__ import annotations
 import abc
 import functools
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from connav.errors import ConnavError
 from connav.geometry import GridSpec, fov_stencil
 from connav.planning.frontiers import candidate_subgoals, frontier_clusters, frontier_mask
 from connav.planning.paths import GridPaths
+from connav.registry import Registry
 
 IntArray = NDArray[np.int64]
 
@@ -111,37 +110,15 @@ class GlobalPlanner(abc.ABC):
         """The next sub-goal for ``inp``; ``rng`` is used by randomised planners only."""
 
 
-PLANNERS: dict[str, type[GlobalPlanner]] = {}
-
-_P = TypeVar("_P", bound=type[GlobalPlanner])
-
-
-def register_planner(name: str) -> Callable[[_P], _P]:
-    """Class decorator: register a :class:`GlobalPlanner` subclass under ``name`` (sets
-    ``cls.name``). A non-subclass raises ``TypeError``, a name taken already ``ValueError``."""
-
-    def deco(cls: _P) -> _P:
-        if not (isinstance(cls, type) and issubclass(cls, GlobalPlanner)):
-            raise TypeError(
-                f"register_planner({name!r}) needs a GlobalPlanner subclass, got {cls!r}"
-            )
-        if name in PLANNERS:
-            raise ValueError(
-                f"a global planner named {name!r} is registered already ({PLANNERS[name]!r})"
-            )
-        cls.name = name
-        PLANNERS[name] = cls
-        return cls
-
-    return deco
+# The registry: planner name -> class (``register_planner`` fills it).
+_REGISTRY: Registry[GlobalPlanner] = Registry(GlobalPlanner, "global planner")
+PLANNERS = _REGISTRY.classes
+register_planner = _REGISTRY.register
 
 
 def make_planner(name: str, **kwargs: Any) -> GlobalPlanner:
     """A new planner of the registered ``name``, constructed with ``kwargs``."""
-    if name not in PLANNERS:
-        known = ", ".join(sorted(PLANNERS)) or "(none)"
-        raise ConnavError(f"unknown global planner {name!r}; known planners: {known}")
-    return PLANNERS[name](**kwargs)
+    return _REGISTRY.make(name, **kwargs)
 
 
 @functools.lru_cache(maxsize=16)
