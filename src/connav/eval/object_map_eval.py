@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import rankdata
 
-from connav.config import WorldConfig
+from connav.config import CameraConfig, WorldConfig
 from connav.data.episodes import make_episode
 from connav.geometry import SE2
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
@@ -150,16 +150,13 @@ def evaluate_object_maps(
 
 def _best_error(
     nav: NavGrid,
-    camera: object,
+    camera: CameraConfig,
     mcfg: ObjectMapConfig,
     poses: list[SE2],
     depth: np.ndarray,
     sims: np.ndarray,
     centre: np.ndarray,
 ) -> float:
-    from connav.config import CameraConfig
-
-    assert isinstance(camera, CameraConfig)
     om = ObjectMap(nav.grid, camera, mcfg)
     for p, d, s in zip(poses, depth, sims):
         om.add_view(d, p, s)
