@@ -24,7 +24,7 @@ import numpy as np
 
 from connav.config import WorldConfig
 from connav.errors import ConnavError
-from connav.geometry import SE2, GridSpec
+from connav.geometry import SE2, GridSpec, disk_cells
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
 from connav.mapping.occupancy import OccupancyMap
 from connav.perception.backbones import Backbone
@@ -95,10 +95,7 @@ class Student:
         self.collided = False
 
     def _disk(self, radius_m: float) -> np.ndarray:
-        r = radius_m / self.grid.resolution_m
-        n = int(math.ceil(r))
-        yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
-        return np.hypot(xx, yy) <= r + 1e-9
+        return disk_cells(radius_m / self.grid.resolution_m)
 
     def _stamp(self, mask: np.ndarray, disk: np.ndarray, xy: np.ndarray) -> None:
         rc = self.grid.world_to_cell(xy[None])[0]

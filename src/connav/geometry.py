@@ -184,6 +184,14 @@ class GridSpec:
         }
 
 
+def disk_cells(radius_cells: float) -> BoolArray:
+    """A ``(2n+1, 2n+1)`` boolean disk of cells whose centres lie within ``radius_cells`` of
+    the centre cell (``n = ceil(radius_cells)``): the structuring element for inflation."""
+    n = math.ceil(radius_cells)
+    yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
+    return np.hypot(xx, yy) <= radius_cells + 1e-9
+
+
 def fov_stencil(
     radius_m: float, half_angle_rad: float, resolution_m: float, yaw_rad: float = 0.0
 ) -> IntArray:

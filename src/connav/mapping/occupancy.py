@@ -42,7 +42,7 @@ from scipy.special import expit
 
 from connav.config import CameraConfig
 from connav.fileio import atomic_write_many
-from connav.geometry import SE2, GridSpec
+from connav.geometry import SE2, GridSpec, disk_cells
 from connav.world.render import pinhole_directions
 
 # map_server's trinary PGM values (what map_saver writes) and the thresholds that read them
@@ -269,10 +269,8 @@ class OccupancyMap:
         """
         if not (math.isfinite(robot_radius_m) and robot_radius_m >= 0):
             raise ValueError(f"robot_radius_m must be finite and >= 0, got {robot_radius_m!r}")
-        r = robot_radius_m / self.grid.resolution_m + 0.5
-        n = math.ceil(r)
-        yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
-        disk = np.hypot(xx, yy) <= r + 1e-9
+        disk = disk_cells(robot_radius_m / self.grid.resolution_m + 0.5)
+        n = disk.shape[0] // 2
         free = self.free
         out = np.zeros(self.grid.shape, dtype=bool)
         rows, cols = np.nonzero(free)

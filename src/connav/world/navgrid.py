@@ -26,7 +26,7 @@ from scipy.sparse import csgraph
 
 from connav.config import RobotConfig
 from connav.errors import ConnavError
-from connav.geometry import SE2, GridSpec
+from connav.geometry import SE2, GridSpec, disk_cells
 from connav.world.scene import Scene, SceneObject
 
 # Moves in the positive half-plane only: the graph is undirected.
@@ -130,10 +130,7 @@ class NavGrid:
         if free_floor.shape != grid.shape or obstacle.shape != grid.shape:
             raise ValueError("masks must have the grid's shape")
         # The robot's centre may be anywhere in its cell: inflate by half a cell more.
-        r = robot_radius_m / grid.resolution_m + 0.5
-        n = int(math.ceil(r))
-        yy, xx = np.mgrid[-n : n + 1, -n : n + 1]
-        disk = np.hypot(xx, yy) <= r + 1e-9
+        disk = disk_cells(robot_radius_m / grid.resolution_m + 0.5)
         not_free = ~free_floor.astype(bool)
         near = ndimage.binary_dilation(not_free, structure=disk, border_value=1)
         trav = free_floor.astype(bool) & ~near
