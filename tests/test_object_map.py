@@ -14,6 +14,7 @@ the origin (a cell corner) has no cell at exactly the 3.2 m radius or on its own
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -25,7 +26,7 @@ from scipy.special import expit
 from connav.config import CameraConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2, GridSpec
-from connav.mapping.object_map import ObjectMap, ObjectMapConfig
+from connav.mapping.object_map import COSINE_MAP_CONFIG, ObjectMap, ObjectMapConfig
 from connav.perception.similarity import (
     cell_similarity,
     column_similarity,
@@ -52,11 +53,12 @@ def wall(d: float) -> np.ndarray:
 
 
 def paper(**kw: float) -> ObjectMap:
-    return ObjectMap(GRID, CAM, ObjectMapConfig(estimator="paper", **kw))
+    """The z-score calibration of cosine similarities (the paper's setting)."""
+    return ObjectMap(GRID, CAM, dataclasses.replace(COSINE_MAP_CONFIG, estimator="paper", **kw))
 
 
 def bearing_map(**kw: float) -> ObjectMap:
-    return ObjectMap(GRID, CAM, ObjectMapConfig(estimator="bearing", **kw))
+    return ObjectMap(GRID, CAM, dataclasses.replace(COSINE_MAP_CONFIG, estimator="bearing", **kw))
 
 
 def cell_polar(pose: SE2) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +159,7 @@ def test_paper_view_stops_at_the_wall(d: float) -> None:
 def test_paper_logodds_sum_the_calibrated_evidence_of_each_view() -> None:
     sims = [0.9, 0.1, 0.2]
     poses = [SE2(0.0, 0.0, 0.0), SE2(0.4, 0.2, math.pi / 6), SE2(2.0, 1.5, math.pi)]
-    om = paper(gain=2.0, cap=3.0)
+    om = paper(gain=2.0, cap=3.0, negative_cap=3.0)
     for pose, s in zip(poses, sims):
         om.add_view(wall(5.0), pose, s)
     # μ = 0.4, σ = sqrt(0.38 / 3); g = clip(2 (z − 1), ±3).
@@ -448,3 +450,24 @@ def test_oracle_cell_similarity_per_block() -> None:
     np.testing.assert_allclose(got[1], [[0.0, 0.0, 0.0], [0.0, 0.25, 0.0]])
     # Averaging the blocks of a row band gives the column strips back.
     np.testing.assert_allclose(got.mean(axis=1), oracle_column_similarity(_ids(), 5, 3))
+
+
+def test_logit_calibration_by_hand() -> None:
+    """Head scores are log-odds already: evidence = clip(s − offset, −negative_cap, cap), with
+    no dependence on the other views (unlike the z-score)."""
+    om = ObjectMap(GRID, CAM, ObjectMapConfig(estimator="bearing"))  # offset 4, caps 8 / 4
+    cfg = om.config
+    assert (cfg.calibration, cfg.logit_offset, cfg.cap, cfg.negative_cap) == ("logit", 4, 8, 4)
+    sims = np.array([[20.0, 5.0, 1.0, -30.0]], dtype=np.float32)  # one row, four columns
+    om.add_view(wall(2.0), ORIGIN, sims)
+    lo = om.logodds()
+    rc = GRID.world_to_cell(np.array([[2.0, 0.0]]))[0]
+    values = set(np.round(np.unique(lo[lo != 0]).astype(np.float64), 4).tolist())
+    # 20 → +8 (capped), 5 → +1, 1 → −3, −30 → −4 (capped); seen-free cells −0.3.
+    assert values <= {8.0, 1.0, -3.0, -4.0, -0.3}
+    assert {8.0, 1.0, -3.0, -4.0} <= values
+    # The wall straight ahead is where the middle columns' evidence goes.
+    assert lo[rc[0], rc[1]] in (1.0, -3.0)
+    # Adding a second view leaves the first view's evidence unchanged where they do not overlap.
+    om.add_view(wall(2.0), SE2(0.0, 0.0, math.pi), sims)
+    assert om.logodds()[rc[0], rc[1]] == lo[rc[0], rc[1]]

@@ -3,11 +3,14 @@ oracle similarity (ground truth), which must put the best cell near the target."
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from connav.eval.object_map_eval import auc, evaluate_object_maps
+from connav.eval.object_map_eval import auc, evaluate_object_maps, evaluate_tour_maps
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+from connav.perception.cellhead import CellMatcher
 
 pytestmark = pytest.mark.slow
 
@@ -37,3 +40,27 @@ def test_oracle_bearing_map_finds_the_targets(house) -> None:  # type: ignore[no
     learned = by[("bearing", "learned")]
     # The control: with the target erased from the views, the map does not find it.
     assert learned["within_1m_erased"] <= 0.25, learned
+
+
+def test_default_object_map_finds_the_targets_of_a_tour(house) -> None:  # type: ignore[no-untyped-def]
+    """The acceptance bar: on one teacher tour of house 0 (views at 224 px, the head trained
+    on houses 1000–1011 only), the default map's best cell lies within 1 m of the target for
+    ≥ 70 % of the targets the tour sees; with the target erased it mostly does not."""
+    world = dataclasses.replace(
+        house.config,
+        camera=dataclasses.replace(house.config.camera, width_px=224, height_px=224),
+    )
+    matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
+    (full,) = evaluate_tour_maps(
+        house.scene, matcher, 0, world, configs=[("bearing", "head")], control=False
+    )
+    s = full.summary()
+    assert s["targets"] >= 90, s
+    assert s["within_1m"] >= 0.70, s
+    ids = [o.id for o in house.scene.targets[:24]]
+    (erased,) = evaluate_tour_maps(
+        house.scene, matcher, 0, world, configs=[("bearing", "head")], target_ids=ids
+    )
+    e = erased.summary()
+    assert e["within_1m_erased"] <= 0.25, e
+    assert e["within_1m"] >= e["within_1m_erased"] + 0.3, e

@@ -27,8 +27,7 @@ from connav.errors import ConnavError
 from connav.geometry import SE2, GridSpec, disk_cells
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
 from connav.mapping.occupancy import OccupancyMap
-from connav.perception.backbones import Backbone
-from connav.perception.similarity import cell_similarity
+from connav.perception.cellhead import CellMatcher
 from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
 from connav.planning.local_planner import LocalPlanner
 from connav.world.sim import IndoorSim, Observation
@@ -66,8 +65,8 @@ class Student:
     def __init__(
         self,
         sim: IndoorSim,
-        target_embedding: np.ndarray,
-        backbone: Backbone,
+        target_code: np.ndarray,
+        matcher: CellMatcher,
         config: AgentConfig,
         world: WorldConfig,
         rng: np.random.Generator,
@@ -75,8 +74,8 @@ class Student:
         if config.method not in _PLANNER_OF:
             raise ConnavError(f"unknown method {config.method!r} (known: {', '.join(METHODS)})")
         self.sim = sim
-        self.target_embedding = target_embedding
-        self.backbone = backbone
+        self.target_code = target_code
+        self.matcher = matcher
         self.config = config
         self.world = world
         self.rng = rng
@@ -93,6 +92,9 @@ class Student:
         self.trace = EpisodeTrace()
         self.excluded_xy: list[tuple[float, float]] = []  # sub-goals that could not be reached
         self.collided = False
+        # Views waiting for the object map: only the global planner reads it, so the views
+        # between two planning steps go through the CNN in one batch (≈ 3× cheaper per view).
+        self._pending: list[Observation] = []
 
     def _disk(self, radius_m: float) -> np.ndarray:
         return disk_cells(radius_m / self.grid.resolution_m)
@@ -115,17 +117,26 @@ class Student:
         self.occupancy.logodds[body] = np.minimum(self.occupancy.logodds[body], -1.0)
         self._stamp(self.visited, self._visited_disk, obs.pose.xy)
         if self.config.method != "frontier":
-            fm = self.backbone.feature_map(obs.rgb)
-            sims = cell_similarity(self.target_embedding, fm)[0]
-            self.object_map.add_view(obs.depth_m, obs.pose, sims)
+            self._pending.append(obs)
         self.trace.poses_own.append(obs.pose.as_tuple())
         world = self.sim.true_pose_world()
         self.trace.positions_world.append((world.x_m, world.y_m))
+
+    def flush_views(self) -> None:
+        """Put the pending views into the object map (one CNN batch)."""
+        if not self._pending:
+            return
+        codes = self.matcher.view_codes(np.stack([o.rgb for o in self._pending]))
+        sims = self.matcher.scores(self.target_code, codes)
+        for o, s in zip(self._pending, sims):
+            self.object_map.add_view(o.depth_m, o.pose, s)
+        self._pending = []
 
     def primary(self) -> np.ndarray:
         """The primary channel the planner scores: object-map probability, 0 where visited."""
         if self.config.method == "frontier":
             return np.zeros(self.grid.shape, dtype=np.float32)
+        self.flush_views()
         p = self.object_map.probability().copy()
         p[self.visited] = 0.0
         return p

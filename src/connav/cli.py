@@ -31,6 +31,28 @@ scene_app = typer.Typer(no_args_is_help=True, help="Generate, import, render and
 app.add_typer(scene_app, name="scene")
 episode_app = typer.Typer(no_args_is_help=True, help="Run object-navigation episodes.")
 app.add_typer(episode_app, name="episode")
+head_app = typer.Typer(no_args_is_help=True, help="Train and measure the per-cell target head.")
+app.add_typer(head_app, name="head")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1000-1011"`` or ``"3,5,7"`` (or a mix) → a list of seeds."""
+    seeds: list[int] = []
+    try:
+        for part in (p.strip() for p in text.split(",")):
+            if "-" in part[1:]:
+                a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            elif part:
+                seeds.append(int(part))
+    except ValueError:
+        raise ConnavError(f"seeds must be like 1000-1011 or 1,2,3, got {text!r}") from None
+    if not seeds:
+        raise ConnavError(f"no seeds in {text!r}")
+    return seeds
 
 
 def parse_pose(text: str) -> SE2:
@@ -193,6 +215,100 @@ def retrieval(
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(json.dumps({"backbone": DEFAULT_BACKBONE, "size_px": size, **res.as_dict()}))
+
+
+@head_app.command("train")
+def head_train(
+    out: Annotated[Path, typer.Option(help="Weights file to write (.pt).")],
+    seeds: Annotated[str, typer.Option(help="Training house seeds.")] = "1000-1011",
+    views: Annotated[int, typer.Option(help="Views rendered per house.")] = 300,
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
+    seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    cache: Annotated[Path, typer.Option(help="Folder caching each house's features.")] = Path(
+        "out/head_cache"
+    ),
+) -> None:
+    """Train the per-cell head on renders of generated houses (reproduces the shipped one with
+    the defaults; never train on the seeds you evaluate)."""
+    from connav.data.cellhead_data import SampleConfig, cached_house_samples
+    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+    from connav.perception.cellhead import TrainConfig, train_cell_head
+
+    try:
+        seed_list = parse_seeds(seeds)
+        if views < 1 or steps < 1:
+            raise ConnavError("--views and --steps must be at least 1")
+        if out.suffix != ".pt":
+            raise ConnavError(f"--out must be a .pt file, got {out}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        backbone = make_backbone(DEFAULT_BACKBONE)
+        houses = cached_house_samples(
+            seed_list,
+            backbone,
+            cache,
+            cfg=SampleConfig(views=views),
+            progress=lambda s: typer.echo(f"house {s}: {time.perf_counter() - t0:.0f} s", err=True),
+        )
+        t1 = time.perf_counter()
+        head = train_cell_head(houses, TrainConfig(steps=steps, seed=seed))
+        head.meta["seeds"] = seed_list
+        head.meta["views_per_house"] = views
+        head.save(out)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(
+        f"wrote {out}: {len(seed_list)} houses, {steps} steps "
+        f"(samples {t1 - t0:.0f} s, training {time.perf_counter() - t1:.0f} s)"
+    )
+
+
+@head_app.command("eval")
+def head_eval(
+    house: Annotated[int, typer.Option(help="Seed of the generated house to measure on.")] = 0,
+    seed: Annotated[int, typer.Option(help="Episode and target-image seed.")] = 0,
+    targets: Annotated[int, typer.Option(help="First N targets (0: all).")] = 0,
+    camera_px: Annotated[int, typer.Option(help="Side of the trajectory's views [px].")] = 224,
+    trajectory: Annotated[
+        str, typer.Option(help="'tour' (one teacher tour) or 'episodes' (one drive each).")
+    ] = "tour",
+    weights: Annotated[Path | None, typer.Option(help="Head weights (default: shipped).")] = None,
+    control: Annotated[bool, typer.Option(help="Also run the target-erased control.")] = True,
+) -> None:
+    """Object-map figures (AUC, best cell within 1 m, erased control) on teacher trajectories."""
+    import dataclasses
+
+    from connav.config import WorldConfig
+    from connav.eval.object_map_eval import evaluate_object_maps, evaluate_tour_maps
+    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+    from connav.perception.cellhead import CellMatcher, load_cell_head
+    from connav.world.houses import generate_house
+
+    try:
+        if trajectory not in ("tour", "episodes"):
+            raise ConnavError(f"unknown trajectory {trajectory!r} (known: tour, episodes)")
+        world = WorldConfig()
+        world = dataclasses.replace(
+            world,
+            camera=dataclasses.replace(world.camera, width_px=camera_px, height_px=camera_px),
+        )
+        scene = generate_house(house, world)
+        ids = [o.id for o in scene.targets][: targets or None]
+        backbone = make_backbone(DEFAULT_BACKBONE)
+        matcher = CellMatcher(backbone, load_cell_head(weights))
+        if trajectory == "tour":
+            scores = evaluate_tour_maps(
+                scene, matcher, seed, world, target_ids=ids, control=control
+            )
+        else:
+            scores = evaluate_object_maps(
+                scene, backbone, seed, world, target_ids=ids, control=control, matcher=matcher
+            )
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    for sc in scores:
+        row = {"house": house, "camera_px": camera_px, "trajectory": trajectory}
+        typer.echo(json.dumps({**row, **sc.summary()}))
 
 
 @episode_app.command("run")

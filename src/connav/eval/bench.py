@@ -130,7 +130,6 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     """Object-map update, one global-planning step and whole episodes on ``scene``."""
     from connav.agent import AgentConfig
     from connav.eval.episode import EpisodeRunner
-    from connav.perception.similarity import cell_similarity
     from connav.world.scene import Scene
 
     assert isinstance(scene, Scene)
@@ -151,9 +150,8 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     ]
     sim = runner.sim
     view = sim.observe()
-    te = runner.target_embedding(targets[0])
-    fm = runner.backbone.feature_map(view.rgb)
-    sims = cell_similarity(te, fm)[0]
+    m = runner.matcher
+    sims = m.scores(runner.target_code(targets[0]), m.view_codes(view.rgb))[0]
 
     def update() -> None:
         student.object_map.add_view(view.depth_m, view.pose, sims)
@@ -161,7 +159,7 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
 
     out.append(
         _result(
-            "object-map update per view (bearing) + read",
+            "object-map update per view (bearing, head) + read",
             time_it(update, 10 if quick else 30),
             f"map of {student.object_map.n_views} views",
         )

@@ -20,6 +20,7 @@ from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+from connav.perception.cellhead import CellMatcher
 from connav.world.scene import Scene
 from connav.world.sim import IndoorSim
 from connav.world.targets import target_images
@@ -55,18 +56,19 @@ class EpisodeRunner:
         self.scene = scene
         self.config = config or WorldConfig()
         self.sim = IndoorSim(scene, self.config)
-        self.backbone = make_backbone(DEFAULT_BACKBONE)
+        self.matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
         self.image_seed = image_seed
-        self._embeddings: dict[int, np.ndarray] = {}
+        self._codes: dict[int, np.ndarray] = {}
 
-    def target_embedding(self, target_id: int) -> np.ndarray:
-        if target_id not in self._embeddings:
+    def target_code(self, target_id: int) -> np.ndarray:
+        """The cell head's code of the target image (what a student would send a proxy)."""
+        if target_id not in self._codes:
             obj = self.scene.object(target_id)
             _, images = target_images(
                 [obj], self.sim.nav, self.sim.renderer, self.image_seed, self.config.target_image
             )
-            self._embeddings[target_id] = self.backbone.embed(images)[0]
-        return self._embeddings[target_id]
+            self._codes[target_id] = self.matcher.target_code(images)[0]
+        return self._codes[target_id]
 
     def run(
         self,
@@ -92,7 +94,7 @@ class EpisodeRunner:
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
         rng = np.random.default_rng([seed, target_id, 7])
         student = Student(
-            self.sim, self.target_embedding(target_id), self.backbone, acfg, self.config, rng
+            self.sim, self.target_code(target_id), self.matcher, acfg, self.config, rng
         )
         first = self.sim.reset(episode.student_start)
         trace = student.run(target_id, first)

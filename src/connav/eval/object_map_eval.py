@@ -19,13 +19,21 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from scipy.stats import rankdata
 
 from connav.config import CameraConfig, WorldConfig
 from connav.data.episodes import make_episode
+from connav.data.tour import TourConfig, teacher_tour
 from connav.geometry import SE2
-from connav.mapping.object_map import ObjectMap, ObjectMapConfig
+from connav.mapping.object_map import (
+    COSINE_MAP_CONFIG,
+    ObjectMap,
+    ObjectMapConfig,
+    ViewGeometry,
+)
 from connav.perception.backbones import Backbone
+from connav.perception.cellhead import CellMatcher
 from connav.perception.similarity import (
     cell_similarity,
     oracle_cell_similarity,
@@ -37,7 +45,14 @@ from connav.world.render import Renderer
 from connav.world.scene import Scene
 from connav.world.targets import target_images
 
-CONFIGS = (("paper", "learned"), ("bearing", "learned"), ("paper", "oracle"), ("bearing", "oracle"))
+CONFIGS = (
+    ("paper", "learned"),
+    ("bearing", "learned"),
+    ("paper", "head"),
+    ("bearing", "head"),
+    ("paper", "oracle"),
+    ("bearing", "oracle"),
+)
 
 
 def auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -81,17 +96,30 @@ def evaluate_object_maps(
     configs: Iterable[tuple[str, str]] = CONFIGS,
     target_ids: list[int] | None = None,
     control: bool = True,
+    matcher: CellMatcher | None = None,
+    cosine_map_config: ObjectMapConfig | None = None,
 ) -> list[MapScore]:
+    """Score each (estimator, similarity) of ``configs``; similarity ``learned`` is the
+    backbone's cosine, ``head`` the cell head's logits (``matcher``, default: the shipped head),
+    ``oracle`` ground truth. Head scores are mapped with ``map_config`` (default: the default
+    ``ObjectMapConfig``), the others with ``cosine_map_config`` (``COSINE_MAP_CONFIG``).
+    These are the per-episode teacher trajectories (one start → goal drive each); see
+    :func:`evaluate_tour_maps` for one tour of the house."""
     cfg = config or WorldConfig()
-    mcfg = map_config or ObjectMapConfig()
+    hcfg = map_config or ObjectMapConfig()
+    mcfg = cosine_map_config or COSINE_MAP_CONFIG
+    configs = tuple(configs)
+    if any(sim == "head" for _, sim in configs) and matcher is None:
+        matcher = CellMatcher(backbone)
     renderer = Renderer(scene)
     nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
     targets = [o for o in scene.targets if target_ids is None or o.id in target_ids]
     _, timgs = target_images(targets, nav, renderer, seed, cfg.target_image)
     temb = backbone.embed(timgs)
+    tcode = matcher.target_code(timgs) if matcher is not None else temb
     scores = {c: MapScore(*c) for c in configs}
     cam = cfg.camera
-    for obj, t_emb in zip(targets, temb):
+    for obj, t_emb, t_code in zip(targets, temb, tcode):
         ep = make_episode(scene, nav, renderer, obj.id, "start", seed, cfg)
         poses = [SE2(*p) for p in ep.teacher_path]
         views = [renderer.render(p, cam) for p in poses]
@@ -99,12 +127,15 @@ def evaluate_object_maps(
         depth = np.stack([v.depth_m for v in views])
         oid = np.stack([v.object_id for v in views])
         fm = backbone.feature_map(rgb)
-        emb = backbone.embed(rgb)
+        emb = _unit_gap(fm)
+        head_sims = _head_sims(matcher, t_code, fm)
         frac = oracle_view_similarity(np.where(depth <= 3.2, oid, -1), obj.id)
         labels = frac >= 0.003
         sims = {
             ("paper", "learned"): view_similarity(t_emb, emb),
             ("bearing", "learned"): cell_similarity(t_emb, fm),
+            ("paper", "head"): head_sims,
+            ("bearing", "head"): head_sims,
             ("paper", "oracle"): oracle_view_similarity(oid, obj.id),
             ("bearing", "oracle"): oracle_cell_similarity(oid, obj.id, fm.shape[-2], fm.shape[-1]),
         }
@@ -114,19 +145,23 @@ def evaluate_object_maps(
             hidden = [renderer.render(p, cam, hide_object=obj.id) for p in poses]
             hrgb = np.stack([v.rgb for v in hidden])
             erased_depth = np.stack([v.depth_m for v in hidden])
+            hfm = backbone.feature_map(hrgb)
             erased_sims = {
-                ("paper", "learned"): view_similarity(t_emb, backbone.embed(hrgb)),
-                ("bearing", "learned"): cell_similarity(t_emb, backbone.feature_map(hrgb)),
+                ("paper", "learned"): view_similarity(t_emb, _unit_gap(hfm)),
+                ("bearing", "learned"): cell_similarity(t_emb, hfm),
+                ("paper", "head"): _head_sims(matcher, t_code, hfm),
+                ("bearing", "head"): _head_sims(matcher, t_code, hfm),
             }
         for key, score in scores.items():
             s = sims[key]
+            kcfg = hcfg if key[1] == "head" else mcfg
             per_view = s if s.ndim == 1 else s.reshape(len(s), -1).max(axis=1)
             score.aucs.append(auc(per_view, labels))
             score.errors_m.append(
                 _best_error(
                     nav,
                     cam,
-                    dataclasses.replace(mcfg, estimator=key[0]),
+                    dataclasses.replace(kcfg, estimator=key[0]),
                     poses,
                     depth,
                     s,
@@ -138,7 +173,7 @@ def evaluate_object_maps(
                     _best_error(
                         nav,
                         cam,
-                        dataclasses.replace(mcfg, estimator=key[0]),
+                        dataclasses.replace(kcfg, estimator=key[0]),
                         poses,
                         erased_depth,
                         erased_sims[key],
@@ -146,6 +181,17 @@ def evaluate_object_maps(
                     )
                 )
     return list(scores.values())
+
+
+def _unit_gap(fm: torch.Tensor) -> np.ndarray:
+    """The backbone's ``embed`` of images whose feature maps are ``fm`` (one CNN pass)."""
+    return torch.nn.functional.normalize(fm.mean(dim=(2, 3)), dim=1).numpy()
+
+
+def _head_sims(matcher: CellMatcher | None, t_code: np.ndarray, fm: torch.Tensor) -> np.ndarray:
+    if matcher is None:
+        return np.zeros((len(fm), *fm.shape[-2:]), dtype=np.float32)
+    return matcher.scores(t_code, matcher.head.cell_codes(fm))
 
 
 def _best_error(
@@ -156,12 +202,109 @@ def _best_error(
     depth: np.ndarray,
     sims: np.ndarray,
     centre: np.ndarray,
+    geometry: list[ViewGeometry] | None = None,
 ) -> float:
     om = ObjectMap(nav.grid, camera, mcfg)
-    for p, d, s in zip(poses, depth, sims):
-        om.add_view(d, p, s)
+    for i, (p, d, s) in enumerate(zip(poses, depth, sims)):
+        om.add_view(d, p, s, geometry=None if geometry is None else geometry[i])
     best = om.best_cell()
     if best is None:
         return float("inf")
     xy = nav.grid.cell_to_world(np.array([best]))[0]
     return float(np.hypot(xy[0] - centre[0], xy[1] - centre[1]))
+
+
+def evaluate_tour_maps(
+    scene: Scene,
+    matcher: CellMatcher,
+    seed: int,
+    config: WorldConfig | None = None,
+    map_config: ObjectMapConfig | None = None,
+    cosine_map_config: ObjectMapConfig | None = None,
+    configs: Iterable[tuple[str, str]] = CONFIGS,
+    target_ids: list[int] | None = None,
+    control: bool = True,
+    tour: TourConfig | None = None,
+) -> list[MapScore]:
+    """The same figures on one teacher tour of the house (``connav.data.tour``): every target
+    the tour sees (≥ 0.3 % of a view's pixels, within 3.2 m) gets the map of all tour views.
+    The control re-renders, with the target erased, only the views that show some of it (the
+    others are unchanged by erasing it)."""
+    cfg = config or WorldConfig()
+    hcfg = map_config or ObjectMapConfig()
+    mcfg = cosine_map_config or COSINE_MAP_CONFIG
+    backbone = matcher.backbone
+    renderer = Renderer(scene)
+    nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
+    cam = cfg.camera
+    poses = [SE2(*p) for p in teacher_tour(nav, seed, tour)]
+    views = [renderer.render(p, cam) for p in poses]
+    depth = np.stack([v.depth_m for v in views])
+    oid = np.stack([v.object_id for v in views])
+    fm = backbone.feature_map(np.stack([v.rgb for v in views]))
+    emb = _unit_gap(fm)
+    codes = matcher.head.cell_codes(fm)
+    targets = [o for o in scene.targets if target_ids is None or o.id in target_ids]
+    _, timgs = target_images(targets, nav, renderer, seed, cfg.target_image)
+    tfm = backbone.feature_map(timgs)
+    temb, tcode = _unit_gap(tfm), matcher.head.target_code(tfm)
+    configs = tuple(configs)
+    scores = {c: MapScore(*c) for c in configs}
+    near = np.where(depth <= 3.2, oid, -1)
+    geoms: dict[tuple[str, tuple[int, ...]], list[ViewGeometry]] = {}
+
+    def geometry(kcfg: ObjectMapConfig, shape: tuple[int, ...]) -> list[ViewGeometry]:
+        key = (kcfg.estimator, shape)
+        if key not in geoms:
+            om = ObjectMap(nav.grid, cam, kcfg)
+            hw = (shape[0], shape[1]) if len(shape) == 2 else (1, 1)
+            geoms[key] = [om.view_geometry(d, p, hw) for d, p in zip(depth, poses)]
+        return geoms[key]
+
+    for obj, t_emb, t_code in zip(targets, temb, tcode):
+        labels = oracle_view_similarity(near, obj.id) >= 0.003
+        if not labels.any():
+            continue
+        sims = {
+            ("paper", "learned"): view_similarity(t_emb, emb),
+            ("bearing", "learned"): cell_similarity(t_emb, fm),
+            ("paper", "head"): matcher.scores(t_code, codes),
+            ("bearing", "head"): matcher.scores(t_code, codes),
+            ("paper", "oracle"): oracle_view_similarity(oid, obj.id),
+            ("bearing", "oracle"): oracle_cell_similarity(oid, obj.id, fm.shape[-2], fm.shape[-1]),
+        }
+        erased: dict[tuple[str, str], np.ndarray] = {}
+        erased_depth = depth
+        shows = np.zeros(0, dtype=np.int64)
+        if control:
+            shows = np.nonzero((oid == obj.id).any(axis=(1, 2)))[0]
+            hidden = [renderer.render(poses[i], cam, hide_object=obj.id) for i in shows]
+            erased_depth = depth.copy()
+            erased_depth[shows] = np.stack([v.depth_m for v in hidden])
+            hfm = fm.clone()
+            hfm[shows] = backbone.feature_map(np.stack([v.rgb for v in hidden]))
+            hcodes = codes.copy()
+            hcodes[shows] = matcher.head.cell_codes(hfm[shows])
+            erased = {
+                ("paper", "learned"): view_similarity(t_emb, _unit_gap(hfm)),
+                ("bearing", "learned"): cell_similarity(t_emb, hfm),
+                ("paper", "head"): matcher.scores(t_code, hcodes),
+                ("bearing", "head"): matcher.scores(t_code, hcodes),
+            }
+        for key, score in scores.items():
+            kcfg = dataclasses.replace(hcfg if key[1] == "head" else mcfg, estimator=key[0])
+            s = sims[key]
+            per_view = s if s.ndim == 1 else s.reshape(len(s), -1).max(axis=1)
+            score.aucs.append(auc(per_view, labels))
+            geo = geometry(kcfg, s.shape[1:])
+            score.errors_m.append(_best_error(nav, cam, kcfg, poses, depth, s, obj.centre, geo))
+            if key in erased:
+                om = ObjectMap(nav.grid, cam, kcfg)
+                hw = (s.shape[1], s.shape[2]) if s.ndim == 3 else (1, 1)
+                egeo = list(geo)
+                for i in shows:
+                    egeo[i] = om.view_geometry(erased_depth[i], poses[i], hw)
+                score.errors_erased_m.append(
+                    _best_error(nav, cam, kcfg, poses, erased_depth, erased[key], obj.centre, egeo)
+                )
+    return list(scores.values())

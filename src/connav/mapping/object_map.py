@@ -38,6 +38,7 @@ from connav.geometry import SE2, GridSpec, wrap_angle
 from connav.world.render import pinhole_directions
 
 ESTIMATORS = ("paper", "bearing")
+CALIBRATIONS = ("zscore", "logit")
 
 
 @dataclass(frozen=True)
@@ -48,9 +49,33 @@ class ObjectMapConfig:
     surface_band_m: float = 0.35
     surface_min_z_m: float = 0.05  # depth returns above this height are surfaces, not floor
     gain: float = 1.0
-    offset_sd: float = 1.0  # similarities this many spreads above the mean are neutral
-    cap: float = 4.0
+    # "logit" (default): s − logit_offset, for similarities that are log-odds already (the
+    # cell head's scores; the offset is the prior log-odds of a cell showing the target).
+    # "zscore": (s − μ) / σ − offset_sd over the map's views, for any similarity (cosines).
+    calibration: str = "logit"
+    logit_offset: float = 4.0
+    offset_sd: float = 1.0  # zscore: similarities this many spreads above the mean are neutral
+    cap: float = 8.0  # evidence for a cell is clipped at +cap …
+    negative_cap: float = 4.0  # … and against it at −negative_cap
     free_evidence: float = 0.3
+
+
+#: The map settings for cosine similarities (the paper's, and the untrained ``learned`` and
+#: ``oracle`` ablations): per-query z-scores.
+COSINE_MAP_CONFIG = ObjectMapConfig(calibration="zscore", cap=4.0, negative_cap=4.0)
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """The cells one view covers (linear indices), their distance [m], the feature column
+    their bearing falls in, the first surface's range along it [m], and the median range of
+    each feature cell's block [m] (``(h, w)``, ``inf`` without a surface)."""
+
+    cells: np.ndarray
+    dist: np.ndarray
+    feat_col: np.ndarray
+    surf: np.ndarray
+    block_range: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -73,6 +98,11 @@ class ObjectMap:
             raise ConnavError(
                 f"unknown object-map estimator {self.config.estimator!r} "
                 f"(known: {', '.join(ESTIMATORS)})"
+            )
+        if self.config.calibration not in CALIBRATIONS:
+            raise ConnavError(
+                f"unknown object-map calibration {self.config.calibration!r} "
+                f"(known: {', '.join(CALIBRATIONS)})"
             )
         self._records: list[_Record] = []
         self._cache: np.ndarray | None = None
@@ -108,14 +138,13 @@ class ObjectMap:
         column (``inf`` where the column sees only floor or nothing)."""
         return self._horizontal(depth_m).min(axis=0)
 
-    def add_view(self, depth_m: np.ndarray, pose: SE2, similarity: float | np.ndarray) -> None:
-        """Add one view at ``pose`` (map frame) with its similarity: a scalar for ``paper``;
-        for ``bearing`` a ``(w,)`` array per feature column, or ``(h, w)`` per feature cell (the
-        evidence of a column then goes to the depth of its best cell)."""
+    def view_geometry(
+        self, depth_m: np.ndarray, pose: SE2, feature_shape: tuple[int, int]
+    ) -> ViewGeometry:
+        """What a view covers, independent of any target: computed once per view and reused
+        for every query (``add_view(..., geometry=)``). ``feature_shape`` is ``(h, w)`` of the
+        similarity grid (``(1, 1)`` for one similarity per view)."""
         cfg = self.config
-        sims = np.asarray(similarity, dtype=np.float32)
-        if not np.all(np.isfinite(sims)):
-            raise ValueError("similarities must be finite")
         horizontal = self._horizontal(depth_m)
         rng_col = horizontal.min(axis=0)
         origin = self.grid.world_to_cell(pose.xy[None])[0]
@@ -134,35 +163,65 @@ class ObjectMap:
         focal = 0.5 * w_px / math.tan(half_hfov)
         col = np.floor(0.5 * w_px - focal * np.tan(bearing)).astype(np.int64).clip(0, w_px - 1)
         surf = np.minimum(rng_col[col], cfg.radius_m)
+        h, w = feature_shape
+        # The median surface range inside each feature cell's block: where its evidence goes.
+        rows = np.linspace(0, self.camera.height_px, h + 1).round().astype(int)
+        cols = np.linspace(0, self.camera.width_px, w + 1).round().astype(int)
+        block_range = np.full((h, w), np.inf)
+        for i in range(h):
+            for j in range(w):
+                block = horizontal[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
+                finite = block[np.isfinite(block)]
+                if len(finite):
+                    block_range[i, j] = np.median(finite)
+        linear = (cells[:, 0] * self.grid.cols + cells[:, 1]).astype(np.int64)
+        return ViewGeometry(linear, dist, (col * w) // w_px, surf, block_range)
+
+    def add_view(
+        self,
+        depth_m: np.ndarray | None,
+        pose: SE2 | None,
+        similarity: float | np.ndarray,
+        geometry: ViewGeometry | None = None,
+    ) -> None:
+        """Add one view at ``pose`` (map frame) with its similarity: a scalar for ``paper``;
+        for ``bearing`` a ``(w,)`` array per feature column, or ``(h, w)`` per feature cell (the
+        evidence of a column then goes to the depth of its best cell). With ``geometry`` (from
+        :meth:`view_geometry` of the same view) the depth and pose are not needed."""
+        cfg = self.config
+        sims = np.asarray(similarity, dtype=np.float32)
+        if not np.all(np.isfinite(sims)):
+            raise ValueError("similarities must be finite")
+        grid_sims = sims.reshape(1, -1) if sims.ndim <= 1 else sims
         if cfg.estimator == "paper":
-            covered = dist <= surf + cfg.surface_band_m
-            cells = cells[covered]
+            grid_sims = grid_sims.reshape(1, 1) if grid_sims.size == 1 else grid_sims
+        if geometry is None:
+            if depth_m is None or pose is None:
+                raise ValueError("add_view needs depth and pose, or a view geometry")
+            geometry = self.view_geometry(depth_m, pose, grid_sims.shape)
+        g = geometry
+        if cfg.estimator == "paper":
+            keep = g.dist <= g.surf + cfg.surface_band_m
+            cells = g.cells[keep]
             sim_index = np.zeros(len(cells), dtype=np.int64)
             flat_sims = np.array([float(sims.max())], dtype=np.float32)
         else:
-            grid_sims = np.atleast_2d(sims) if sims.ndim <= 1 else sims
-            if sims.ndim == 0:
-                grid_sims = np.full((1, 1), float(sims), dtype=np.float32)
             h, w = grid_sims.shape
+            if g.block_range.shape != (h, w):
+                raise ValueError(
+                    f"similarity grid {grid_sims.shape} does not match the view geometry "
+                    f"{g.block_range.shape}"
+                )
             best_row = np.argmax(grid_sims, axis=0)  # (w,)
             flat_sims = grid_sims[best_row, np.arange(w)]
-            # Depth of each column's best cell: the median surface range inside its block.
-            rows = np.linspace(0, self.camera.height_px, h + 1).round().astype(int)
-            cols = np.linspace(0, self.camera.width_px, w + 1).round().astype(int)
-            place = np.empty(w)
-            for j in range(w):
-                block = horizontal[rows[best_row[j]] : rows[best_row[j] + 1], cols[j] : cols[j + 1]]
-                finite = block[np.isfinite(block)]
-                place[j] = np.median(finite) if len(finite) else np.inf
-            feat_col = (col * w) // self.camera.width_px
-            target_range = np.minimum(place[feat_col], cfg.radius_m)
-            at_target = np.abs(dist - target_range) <= cfg.surface_band_m
-            seen_free = dist < surf - cfg.surface_band_m
+            place = g.block_range[best_row, np.arange(w)]
+            target_range = np.minimum(place[g.feat_col], cfg.radius_m)
+            at_target = np.abs(g.dist - target_range) <= cfg.surface_band_m
+            seen_free = g.dist < g.surf - cfg.surface_band_m
             keep = at_target | seen_free
-            cells = cells[keep]
-            sim_index = np.where(at_target[keep], feat_col[keep], -1).astype(np.int64)
-        linear = cells[:, 0] * self.grid.cols + cells[:, 1]
-        self._records.append(_Record(linear.astype(np.int64), sim_index, flat_sims))
+            cells = g.cells[keep]
+            sim_index = np.where(at_target[keep], g.feat_col[keep], -1).astype(np.int64)
+        self._records.append(_Record(cells, sim_index, flat_sims))
         self._cache = None
 
     # ------------------------------------------------------------------ reading
@@ -185,7 +244,11 @@ class ObjectMap:
             cells = np.concatenate([r.cells for r in self._records])
             ev = []
             for r in self._records:
-                g = np.clip(cfg.gain * ((r.sims - mu) / sd - cfg.offset_sd), -cfg.cap, cfg.cap)
+                if cfg.calibration == "logit":
+                    z = r.sims.astype(np.float64) - cfg.logit_offset
+                else:
+                    z = (r.sims - mu) / sd - cfg.offset_sd
+                g = np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
                 ev.append(
                     np.where(r.sim_index >= 0, g[np.maximum(r.sim_index, 0)], -cfg.free_evidence)
                 )

@@ -1,0 +1,178 @@
+"""Training samples for the per-cell head (``connav.perception.cellhead``), rendered from
+generated houses.
+
+Per house: each target's close-up from ``variants`` different viewpoints (the target images of
+that many image seeds), and ``views`` robot-camera views at each image size, most of them aimed
+near a random target from 0.5–3.2 m (so that objects appear at every place in the image and at
+every size), the rest from random free poses. Each feature cell is labelled from the object-id
+image: the target whose pixels cover at least ``min_fraction`` of the cell's block, background
+when targets cover less than ``max_background_fraction``, otherwise ambiguous.
+
+Use houses of other seeds than those you evaluate on: the package's head is trained on seeds
+1000–1011 (see ``docs/object_map.md``) and evaluated on 0–7.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from connav.config import WorldConfig
+from connav.errors import ConnavError
+from connav.fileio import atomic_write_many
+from connav.geometry import SE2
+from connav.perception.backbones import Backbone
+from connav.perception.cellhead import HouseSamples
+from connav.world.houses import generate_house
+from connav.world.navgrid import NavGrid
+from connav.world.render import Renderer
+from connav.world.targets import target_images
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    views: int = 300
+    variants: int = 2
+    sizes: tuple[int, ...] = (128, 224)
+    aimed_fraction: float = 0.8
+    min_range_m: float = 0.5
+    max_range_m: float = 3.2
+    max_yaw_offset_deg: float = 35.0
+    min_fraction: float = 0.2
+    max_background_fraction: float = 0.02
+
+
+def block_labels(
+    object_id: np.ndarray, target_ids: np.ndarray, h: int, w: int, cfg: SampleConfig
+) -> np.ndarray:
+    """``(h, w)`` int16 labels of one ``(H, W)`` object-id image split into ``h × w`` blocks:
+    index into ``target_ids``, ``-1`` background, ``-2`` ambiguous."""
+    hh, ww = object_id.shape
+    rows = np.searchsorted(np.linspace(0, hh, h + 1).round()[1:-1], np.arange(hh), side="right")
+    cols = np.searchsorted(np.linspace(0, ww, w + 1).round()[1:-1], np.arange(ww), side="right")
+    block = (rows[:, None] * w + cols[None, :]).ravel()
+    lookup = {int(t): i for i, t in enumerate(target_ids)}
+    index = np.array([lookup.get(int(o), -1) for o in range(int(object_id.max()) + 1)] or [-1])
+    oid = object_id.ravel()
+    tix = np.where(oid >= 0, index[np.maximum(oid, 0)], -1)
+    k = len(target_ids)
+    counts = np.bincount(block * (k + 1) + tix + 1, minlength=h * w * (k + 1)).reshape(h * w, -1)
+    size = counts.sum(axis=1)
+    frac = counts[:, 1:] / size[:, None]
+    best = frac.argmax(axis=1)
+    best_frac = frac[np.arange(h * w), best]
+    labels = np.full(h * w, -2, dtype=np.int16)
+    labels[frac.sum(axis=1) < cfg.max_background_fraction] = -1
+    labels[best_frac >= cfg.min_fraction] = best[best_frac >= cfg.min_fraction]
+    return labels.reshape(h, w)
+
+
+def _aimed_pose(nav: NavGrid, centre: np.ndarray, cfg: SampleConfig, rng: np.random.Generator):
+    gx, gy = nav.grid.cell_centres()
+    tx, ty = gx[nav.traversable], gy[nav.traversable]
+    d = np.hypot(tx - centre[0], ty - centre[1])
+    near = np.nonzero((d >= cfg.min_range_m) & (d <= cfg.max_range_m))[0]
+    if len(near) == 0:
+        return None
+    i = near[int(rng.integers(len(near)))]
+    yaw = math.atan2(centre[1] - ty[i], centre[0] - tx[i])
+    yaw += math.radians(rng.uniform(-cfg.max_yaw_offset_deg, cfg.max_yaw_offset_deg))
+    return SE2(float(tx[i]), float(ty[i]), yaw)
+
+
+def house_samples(
+    seed: int,
+    backbone: Backbone,
+    config: WorldConfig | None = None,
+    cfg: SampleConfig | None = None,
+) -> HouseSamples:
+    """Render and featurise the training samples of the house of ``seed``."""
+    world = config or WorldConfig()
+    cfg = cfg or SampleConfig()
+    scene = generate_house(seed, world)
+    nav = NavGrid.from_scene(scene, world.robot, world.map.resolution_m)
+    renderer = Renderer(scene)
+    targets = list(scene.targets)
+    if not targets:
+        raise ConnavError(f"house {seed} has no targets")
+    target_ids = np.array([o.id for o in targets])
+    feats = []
+    for v in range(cfg.variants):
+        _, images = target_images(targets, nav, renderer, seed * 1000 + v, world.target_image)
+        feats.append(backbone.feature_map(images).mean(dim=(2, 3)).numpy().astype(np.float16))
+    rng = np.random.default_rng([seed, 7])
+    poses: list[SE2] = []
+    while len(poses) < cfg.views:
+        pose = None
+        if rng.random() < cfg.aimed_fraction:
+            obj = targets[int(rng.integers(len(targets)))]
+            pose = _aimed_pose(nav, obj.centre, cfg, rng)
+        poses.append(pose if pose is not None else nav.sample_free_pose(rng))
+    cells: dict[int, np.ndarray] = {}
+    labels: dict[int, np.ndarray] = {}
+    for size in cfg.sizes:
+        cam = dataclasses.replace(world.camera, width_px=size, height_px=size)
+        views = [renderer.render(p, cam) for p in poses]
+        fm = backbone.feature_map(np.stack([v.rgb for v in views]))
+        h, w = fm.shape[-2:]
+        cells[size] = fm.numpy().astype(np.float16)
+        labels[size] = np.stack([block_labels(v.object_id, target_ids, h, w, cfg) for v in views])
+    return HouseSamples(np.stack(feats), cells, labels)
+
+
+def save_samples(samples: HouseSamples, path: Path) -> None:
+    arrays: dict[str, np.ndarray] = {"target_features": samples.target_features}
+    for size in samples.cells:
+        arrays[f"cells_{size}"] = samples.cells[size]
+        arrays[f"labels_{size}"] = samples.labels[size]
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    atomic_write_many({path: buf.getvalue()})
+
+
+def load_samples(path: Path) -> HouseSamples:
+    try:
+        with np.load(path) as z:
+            sizes = sorted(int(k.split("_")[1]) for k in z.files if k.startswith("cells_"))
+            return HouseSamples(
+                z["target_features"],
+                {s: z[f"cells_{s}"] for s in sizes},
+                {s: z[f"labels_{s}"] for s in sizes},
+            )
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConnavError(f"training samples {path} are unreadable: {exc}") from exc
+
+
+def cached_house_samples(
+    seeds: list[int],
+    backbone: Backbone,
+    cache_dir: Path,
+    config: WorldConfig | None = None,
+    cfg: SampleConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[HouseSamples]:
+    """``house_samples`` for each seed, cached as ``cache_dir/house_<seed>.npz``."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    # The file name carries the settings, so a cache made with others is never reused.
+    key = hashlib.sha256(
+        repr((config or WorldConfig(), cfg or SampleConfig(), backbone.name)).encode()
+    ).hexdigest()[:10]
+    out = []
+    for seed in seeds:
+        path = cache_dir / f"house_{seed}_{key}.npz"
+        if path.is_file():
+            out.append(load_samples(path))
+        else:
+            s = house_samples(seed, backbone, config, cfg)
+            save_samples(s, path)
+            out.append(s)
+        if progress is not None:
+            progress(seed)
+    return out

@@ -1,0 +1,253 @@
+"""A small per-cell embedding head on a frozen backbone: *where* in a view is the target?
+
+The backbone's last-block feature map has one 1280-d vector per image cell (4 × 4 at 128 px,
+7 × 7 at 224 px for EfficientNet-Lite0). Two small MLP towers (1280 → 256 → 128, ReLU) map
+
+* each **view cell** to a unit vector ``c`` (``CellHead.cell_codes``), and
+* the **target image** (its globally average-pooled features) to a unit vector ``t``
+  (``CellHead.target_code``),
+
+and a cell's score is the logit ``scale · ⟨c, t⟩ − bias``: trained so that
+``softmax([scores of all targets…, 0])`` classifies a cell as showing one of a house's targets
+or the background. The score of one target alone is therefore the log-odds of "this cell shows
+the target" against "this cell shows background".
+
+Training (:func:`train_cell_head`) uses only renders of houses of *other* seeds than those
+evaluated (see ``connav.data.cellhead_data`` and ``connav train-head``); the backbone stays
+frozen, so features are computed once and training takes about a minute on 2 cores. The
+weights the package ships are loaded by :func:`load_cell_head` with no argument.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from connav.errors import ConnavError
+from connav.fileio import atomic_write_many
+
+#: The file the package ships, trained for the default backbone.
+DEFAULT_HEAD_FILE = "cell_head_efficientnet_lite0.pt"
+_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class CellHeadConfig:
+    in_dim: int = 1280
+    hidden_dim: int = 256
+    out_dim: int = 128
+    backbone: str = "efficientnet_lite0"
+
+
+def _tower(cfg: CellHeadConfig) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(cfg.in_dim, cfg.hidden_dim), nn.ReLU(), nn.Linear(cfg.hidden_dim, cfg.out_dim)
+    )
+
+
+class CellHead(nn.Module):
+    """Two towers and a learned logit scale and bias (see the module docstring)."""
+
+    def __init__(self, config: CellHeadConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or CellHeadConfig()
+        self.cell = _tower(self.config)
+        self.target = _tower(self.config)
+        self.log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
+        self.bias = nn.Parameter(torch.tensor(5.0))
+        self.meta: dict[str, Any] = {}  # how it was trained, saved with the weights
+
+    def _codes_of(self, tower: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(tower(x), dim=-1)
+
+    def cell_codes(self, feature_maps: torch.Tensor | np.ndarray) -> np.ndarray:
+        """``(N, C, h, w)`` backbone feature maps → ``(N, h, w, D)`` float32 unit codes."""
+        fm = self._check(feature_maps, 4, "feature maps")
+        with torch.inference_mode():
+            return self._codes_of(self.cell, fm.permute(0, 2, 3, 1)).numpy().astype(np.float32)
+
+    def target_code(self, feature_maps: torch.Tensor | np.ndarray) -> np.ndarray:
+        """``(N, C, h, w)`` feature maps of target images → ``(N, D)`` float32 unit codes."""
+        fm = self._check(feature_maps, 4, "feature maps")
+        with torch.inference_mode():
+            return self._codes_of(self.target, fm.mean(dim=(2, 3))).numpy().astype(np.float32)
+
+    def scores(self, target_code: np.ndarray, cell_codes: np.ndarray) -> np.ndarray:
+        """``(N, h, w)`` float32 logits of one target code ``(D,)`` against cell codes
+        ``(N, h, w, D)``: log-odds of "the cell shows the target" against background."""
+        t = np.asarray(target_code, dtype=np.float32)
+        c = np.asarray(cell_codes, dtype=np.float32)
+        if t.shape != (self.config.out_dim,) or c.shape[-1:] != (self.config.out_dim,):
+            raise ValueError(
+                f"codes must have length {self.config.out_dim}: target {t.shape}, cells {c.shape}"
+            )
+        scale = float(self.log_scale.detach().exp())
+        return (scale * (c @ t) - float(self.bias.detach())).astype(np.float32)
+
+    def _check(self, x: torch.Tensor | np.ndarray, ndim: int, what: str) -> torch.Tensor:
+        t = torch.as_tensor(x, dtype=torch.float32)
+        if t.ndim != ndim or t.shape[1] != self.config.in_dim:
+            raise ValueError(
+                f"{what} must be (N, {self.config.in_dim}, h, w), got {tuple(t.shape)}"
+            )
+        return t
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> None:
+        buf = io.BytesIO()
+        torch.save(
+            {
+                "format": _FORMAT,
+                "config": asdict(self.config),
+                "meta": self.meta,
+                "state_dict": {
+                    k: v.detach().to(torch.float16) for k, v in self.state_dict().items()
+                },
+            },
+            buf,
+        )
+        atomic_write_many({Path(path): buf.getvalue()})
+
+
+def load_cell_head(path: str | Path | None = None) -> CellHead:
+    """Load a head saved by :meth:`CellHead.save`; ``None`` loads the one the package ships."""
+    if path is None:
+        ref = resources.files("connav.perception").joinpath("weights", DEFAULT_HEAD_FILE)
+        with resources.as_file(ref) as p:
+            return load_cell_head(p)
+    path = Path(path)
+    if not path.is_file():
+        raise ConnavError(f"cell head weights {path} not found")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise ConnavError(f"cell head weights {path} are unreadable: {exc}") from exc
+    if not isinstance(blob, dict) or blob.get("format") != _FORMAT:
+        raise ConnavError(f"cell head weights {path}: not a connav cell head (format {_FORMAT})")
+    try:
+        head = CellHead(CellHeadConfig(**blob["config"]))
+        head.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()}, strict=True)
+    except (TypeError, KeyError, RuntimeError) as exc:
+        raise ConnavError(f"cell head weights {path} do not fit the head: {exc}") from exc
+    head.meta = dict(blob.get("meta", {}))
+    return head.eval().requires_grad_(False)
+
+
+# ---------------------------------------------------------------------------- training
+@dataclass
+class HouseSamples:
+    """Frozen-backbone features of one training house.
+
+    ``target_features``: ``(V, K, C)`` pooled features of each of the house's ``K`` targets,
+    from ``V`` different close-up viewpoints. ``cells[size]``: ``(N, C, h, w)`` view feature
+    maps (float16) at that image size; ``labels[size]``: ``(N, h, w)`` int16, the target index
+    a cell shows, ``-1`` background, ``-2`` ambiguous (left out of the loss).
+    """
+
+    target_features: np.ndarray
+    cells: dict[int, np.ndarray]
+    labels: dict[int, np.ndarray]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    views_per_step: int = 48
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+
+
+def train_cell_head(
+    houses: Sequence[HouseSamples],
+    config: TrainConfig | None = None,
+    head_config: CellHeadConfig | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> CellHead:
+    """Train a head, contrastively within each house: every labelled cell is classified among
+    that house's targets plus background (cross-entropy, positives and background weighted
+    equally in total). Deterministic for a seed (``torch.manual_seed`` + a numpy Generator)."""
+    cfg = config or TrainConfig()
+    if not houses:
+        raise ConnavError("train_cell_head needs at least one house of samples")
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(int(rng.integers(2**31)))
+    head = CellHead(head_config)
+    head.train()
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
+    sizes = sorted({s for h in houses for s in h.cells})
+    for step in range(cfg.steps):
+        house = houses[int(rng.integers(len(houses)))]
+        size = sizes[int(rng.integers(len(sizes)))]
+        if size not in house.cells:
+            continue
+        n = len(house.cells[size])
+        idx = rng.choice(n, size=min(cfg.views_per_step, n), replace=False)
+        fm = torch.from_numpy(house.cells[size][idx].astype(np.float32))
+        lab = torch.from_numpy(house.labels[size][idx].astype(np.int64)).reshape(-1)
+        cells = fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1])
+        keep = lab >= -1
+        cells, lab = cells[keep], lab[keep]
+        if len(lab) == 0:
+            continue
+        variant = int(rng.integers(house.target_features.shape[0]))
+        tf = torch.from_numpy(house.target_features[variant].astype(np.float32))
+        c = head._codes_of(head.cell, cells)
+        t = head._codes_of(head.target, tf)
+        logits = head.log_scale.exp() * (c @ t.T) - head.bias
+        full = torch.cat([logits, torch.zeros(len(c), 1)], dim=1)
+        k = tf.shape[0]
+        target = torch.where(lab < 0, torch.full_like(lab, k), lab)
+        per_cell = F.cross_entropy(full, target, reduction="none")
+        pos = lab >= 0
+        loss = per_cell[~pos].mean() if bool((~pos).any()) else torch.zeros(())
+        if bool(pos.any()):
+            loss = loss + per_cell[pos].mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if progress is not None:
+            progress(step, float(loss.detach()))
+    head.meta = {"train": asdict(cfg), "houses": len(houses), "sizes": sizes}
+    return head.eval().requires_grad_(False)
+
+
+class CellMatcher:
+    """A backbone and a head: target images → codes, views → per-cell codes → scores.
+
+    ``target_code`` is what a student sends to a teacher's proxy (``out_dim`` floats);
+    ``view_codes`` is what the proxy caches per history view.
+    """
+
+    def __init__(self, backbone: Any, head: CellHead | None = None) -> None:
+        self.backbone = backbone
+        self.head = head if head is not None else load_cell_head()
+        want = self.head.config.backbone
+        if getattr(backbone, "name", want) != want:
+            raise ConnavError(
+                f"the cell head was trained on {want!r} features, not {backbone.name!r}"
+            )
+
+    def target_code(self, images: np.ndarray) -> np.ndarray:
+        """``(N, D)`` codes of uint8 RGB target images ``(N, H, W, 3)``."""
+        return self.head.target_code(self.backbone.feature_map(images))
+
+    def view_codes(self, images: np.ndarray) -> np.ndarray:
+        """``(N, h, w, D)`` per-cell codes of uint8 RGB views ``(N, H, W, 3)`` (or one view)."""
+        return self.head.cell_codes(self.backbone.feature_map(images))
+
+    def scores(self, target_code: np.ndarray, view_codes: np.ndarray) -> np.ndarray:
+        """``(N, h, w)`` logits, see :meth:`CellHead.scores`."""
+        return self.head.scores(target_code, view_codes)
