@@ -4,8 +4,11 @@ Methods (:data:`METHODS`):
 
 * ``wo_merge`` — the paper's information-gain planner on the student's own object map;
 * ``frontier`` — a random frontier sub-goal (seeded), no object map;
-* ``proposed`` — ``wo_merge`` plus the teacher's map merged under localisation hypotheses
-  (the transfer issue; not in this module yet).
+* ``proposed`` — ``wo_merge`` plus the teacher's object map (asked for once, at the start)
+  aligned under the localisation hypotheses (asked for at the start and at every reached
+  sub-goal; the latest answer that is not ``novel`` is the one merged): max → primary, sum →
+  secondary. A teacher that does not answer leaves the student on its own (``wo_merge``),
+  and the trace records it.
 
 Loop: observe (RGB-D) → update the obstacle map and the student's object map (cells within
 ``visited_radius_m`` of a visited pose are target-free) → the global planner picks a frontier
@@ -25,14 +28,17 @@ import numpy as np
 from connav.config import WorldConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2, GridSpec, disk_cells
+from connav.mapping.codec import SparseMap
+from connav.mapping.merge import align, merge_channels, student_from_teacher
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
 from connav.mapping.occupancy import OccupancyMap
 from connav.perception.cellhead import CellMatcher
 from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
 from connav.planning.local_planner import LocalPlanner
+from connav.transfer.transport import TeacherClient
 from connav.world.sim import IndoorSim, Observation
 
-METHODS = ("wo_merge", "frontier")
+METHODS = ("wo_merge", "frontier", "proposed")
 _PLANNER_OF = {"wo_merge": "info_gain", "frontier": "random_frontier", "proposed": "info_gain"}
 
 
@@ -57,6 +63,9 @@ class EpisodeTrace:
     poses_own: list[tuple[float, float, float]] = field(default_factory=list)
     subgoals_own: list[tuple[float, float]] = field(default_factory=list)
     end_reason: str = ""
+    localizations: int = 0
+    novel_answers: int = 0
+    transfer_errors: list[str] = field(default_factory=list)
 
 
 class Student:
@@ -70,6 +79,7 @@ class Student:
         config: AgentConfig,
         world: WorldConfig,
         rng: np.random.Generator,
+        teacher: TeacherClient | None = None,
     ) -> None:
         if config.method not in _PLANNER_OF:
             raise ConnavError(f"unknown method {config.method!r} (known: {', '.join(METHODS)})")
@@ -95,6 +105,10 @@ class Student:
         # Views waiting for the object map: only the global planner reads it, so the views
         # between two planning steps go through the CNN in one batch (≈ 3× cheaper per view).
         self._pending: list[Observation] = []
+        self.teacher = teacher if config.method == "proposed" else None
+        self.teacher_map: SparseMap | None = None
+        self.teacher_aligned: list[np.ndarray] = []
+        self._views: list[Observation] = []
 
     def _disk(self, radius_m: float) -> np.ndarray:
         return disk_cells(radius_m / self.grid.resolution_m)
@@ -116,6 +130,9 @@ class Student:
         self._stamp(body, self._body_disk, obs.pose.xy)
         self.occupancy.logodds[body] = np.minimum(self.occupancy.logodds[body], -1.0)
         self._stamp(self.visited, self._visited_disk, obs.pose.xy)
+        if self.teacher is not None:
+            # The latest views, for localisation queries (proposed only).
+            self._views = [*self._views[-15:], obs]
         if self.config.method != "frontier":
             self._pending.append(obs)
         self.trace.poses_own.append(obs.pose.as_tuple())
@@ -137,9 +154,55 @@ class Student:
         if self.config.method == "frontier":
             return np.zeros(self.grid.shape, dtype=np.float32)
         self.flush_views()
-        p = self.object_map.probability().copy()
+        p = self.object_map.probability()
+        p, _ = merge_channels(p, self.teacher_aligned)
         p[self.visited] = 0.0
         return p
+
+    def secondary(self) -> np.ndarray:
+        """The secondary channel: the sum of the aligned teacher maps, 0 where visited."""
+        _, s = merge_channels(np.zeros(self.grid.shape, dtype=np.float32), self.teacher_aligned)
+        s[self.visited] = 0.0
+        return s
+
+    # ------------------------------------------------------------------ transfer
+    def ask_teacher_map(self) -> None:
+        if self.teacher is None:
+            return
+        self.teacher_map = self.teacher.object_map(self.target_code)
+        self._note_errors()
+
+    def localize(self, views: list[Observation]) -> None:
+        """Ask where a view stands on the teacher's map, trying ``views`` (the look-around
+        just made) in turn until an answer is not ``novel``; align the teacher's map under each
+        hypothesis of that answer. All answers ``novel`` keeps the previous alignment."""
+        if self.teacher is None or self.teacher_map is None:
+            return
+        for view in views:
+            reply = self.teacher.localize(view.rgb)
+            self._note_errors()
+            if reply is None:
+                return  # the teacher is gone or broken: do not keep asking now
+            self.trace.localizations += 1
+            if reply.novel:
+                self.trace.novel_answers += 1
+                continue
+            dense = self.teacher_map.dense()
+            self.teacher_aligned = [
+                align(
+                    dense,
+                    self.teacher_map.grid,
+                    student_from_teacher(SE2(x, y, yaw), view.pose),
+                    self.grid,
+                )
+                for x, y, yaw, _score in reply.hypotheses
+            ]
+            return
+
+    def _note_errors(self) -> None:
+        if self.teacher is not None and self.teacher.errors:
+            self.trace.transfer_errors.extend(self.teacher.errors)
+            self.teacher.errors.clear()
 
     def traversable(self) -> np.ndarray:
         return self.occupancy.traversable(self.world.robot.radius_m) & self.occupancy.free
@@ -155,7 +218,7 @@ class Student:
             robot_rc=(int(rc[0]), int(rc[1])),
             visited_xy=visited_xy,
             primary=self.primary(),
-            secondary=np.zeros(self.grid.shape, dtype=np.float32),
+            secondary=self.secondary(),
         )
 
     # ------------------------------------------------------------------ acting
@@ -180,6 +243,15 @@ class Student:
             return True
         return False
 
+    def _look_around(self, target_id: int) -> bool:
+        """Turn once around (if configured) and localise on the views; True when over."""
+        before = self.trace.steps
+        if self.config.look_around_at_subgoals and self._spin(target_id):
+            return True
+        made = self.trace.steps - before
+        self.localize(self._views[-made:] if made else self._views[-1:])
+        return False
+
     def _spin(self, target_id: int) -> bool:
         """Turn once around in place, observing; True when the episode is over. A full turn,
         so the heading stays on the grid's axes."""
@@ -193,8 +265,10 @@ class Student:
         if self.sim.target_detected(target_id):
             self.trace.success, self.trace.end_reason = True, "detected"
             return self.trace
+        self.ask_teacher_map()
         if self.config.initial_spin and self._spin(target_id):
             return self.trace
+        self.localize(self._views)
         turn_rad = math.radians(self.world.robot.turn_deg)
         while True:
             pose = self.trace.poses_own[-1]
@@ -212,9 +286,8 @@ class Student:
             while True:
                 here = SE2(*self.trace.poses_own[-1])
                 step = local.next_step(here, self.traversable())
-                if step.done == "reached" and self.config.look_around_at_subgoals:
-                    if self._spin(target_id):
-                        return self.trace
+                if step.done == "reached" and self._look_around(target_id):
+                    return self.trace
                 if step.done is not None:
                     break
                 for action in step.actions:

@@ -16,16 +16,41 @@ import numpy as np
 from connav.agent import AgentConfig, EpisodeTrace, Student
 from connav.config import WorldConfig
 from connav.data.episodes import SCENARIOS, Episode, make_episode
+from connav.data.history import History
 from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import CellMatcher
+from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+from connav.transfer.proxy import StudentProxy
+from connav.transfer.transport import InProcessTransport, TeacherClient
 from connav.world.scene import Scene
 from connav.world.sim import IndoorSim
 from connav.world.targets import target_images
 
-METHODS = ("wo_merge", "frontier")
+METHODS = ("wo_merge", "frontier", "proposed")
+LOCALIZERS = ("synthetic",)
+
+
+@dataclass(frozen=True)
+class TransferConfig:
+    """How ``proposed`` talks to its teacher: the localiser, its error rate P^E, the
+    teacher's camera (its history is recorded at ``teacher_camera_px``), and how many cells
+    the proxy sends."""
+
+    localizer: str = "synthetic"
+    p_error: float = 0.0
+    teacher_camera_px: int = 224
+    top_k: int = 256
+
+    def __post_init__(self) -> None:
+        if self.localizer not in LOCALIZERS:
+            raise ConnavError(
+                f"unknown localizer {self.localizer!r} (known: {', '.join(LOCALIZERS)})"
+            )
+        if not (0.0 <= self.p_error <= 1.0):
+            raise ConnavError(f"p_error (P^E) must be in [0, 1], got {self.p_error}")
 
 
 @dataclass
@@ -36,6 +61,9 @@ class EpisodeOutcome:
     trace: EpisodeTrace
     student: Student
     wall_s: float
+    p_error: float | None = None
+    bytes_up: int = 0
+    bytes_down: int = 0
 
     def record(self) -> dict[str, Any]:
         return {
@@ -46,6 +74,12 @@ class EpisodeOutcome:
             **self.metrics.as_dict(),
             "end_reason": self.trace.end_reason,
             "wall_s": round(self.wall_s, 3),
+            "p_e": self.p_error,
+            "bytes_up": self.bytes_up,
+            "bytes_down": self.bytes_down,
+            "localizations": self.trace.localizations,
+            "novel_answers": self.trace.novel_answers,
+            "transfer_failed": bool(self.trace.transfer_errors),
         }
 
 
@@ -59,6 +93,34 @@ class EpisodeRunner:
         self.matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
         self.image_seed = image_seed
         self._codes: dict[int, np.ndarray] = {}
+        self._proxies: dict[tuple[int, str, int, int], StudentProxy] = {}
+
+    def teacher_history(self, episode: Episode, camera_px: int) -> History:
+        """The teacher's history of an episode, in its own frame (its start pose)."""
+        cam = dataclasses.replace(self.config.camera, width_px=camera_px, height_px=camera_px)
+        world = [SE2(*p) for p in episode.teacher_path]
+        views = [self.sim.renderer.render(p, cam) for p in world]
+        start_inv = world[0].inverse()
+        own = np.array([(start_inv @ p).as_tuple() for p in world])
+        return History(
+            np.arange(len(own), dtype=np.float64),
+            own,
+            [""] * len(own),
+            cam,
+            [],
+            None,
+            None,
+            np.stack([v.rgb for v in views]),
+            np.stack([v.depth_m for v in views]),
+        )
+
+    def proxy(self, episode: Episode, transfer: TransferConfig) -> StudentProxy:
+        """The proxy over the episode's teacher history (built once per episode and camera)."""
+        key = (episode.target_id, episode.scenario, episode.seed, transfer.teacher_camera_px)
+        if key not in self._proxies:
+            history = self.teacher_history(episode, transfer.teacher_camera_px)
+            self._proxies[key] = StudentProxy(history, self.matcher, top_k=transfer.top_k)
+        return self._proxies[key]
 
     def target_code(self, target_id: int) -> np.ndarray:
         """The cell head's code of the target image (what a student would send a proxy)."""
@@ -78,8 +140,10 @@ class EpisodeRunner:
         seed: int,
         agent: AgentConfig | None = None,
         student_start: SE2 | None = None,
+        transfer: TransferConfig | None = None,
     ) -> EpisodeOutcome:
-        """One episode; ``student_start`` (world frame) overrides the generated start."""
+        """One episode; ``student_start`` (world frame) overrides the generated start;
+        ``transfer`` configures ``proposed`` (default ``TransferConfig()``: synthetic, P^E 0)."""
         if method not in METHODS:
             raise ConnavError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
         if scenario not in SCENARIOS:
@@ -93,8 +157,30 @@ class EpisodeRunner:
             episode = dataclasses.replace(episode, student_start=student_start)
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
         rng = np.random.default_rng([seed, target_id, 7])
+        client = None
+        tcfg = transfer or TransferConfig()
+        if method == "proposed":
+            proxy = self.proxy(episode, tcfg)
+            teacher_start_inv = SE2(*episode.teacher_path[0]).inverse()
+
+            def truth(image: np.ndarray | None) -> SE2 | None:
+                # Ground truth, as the paper's synthetic localiser: the true pose of the
+                # queried view in the teacher's frame.
+                world = None if image is None else self.sim.true_pose_of_view(image)
+                return None if world is None else teacher_start_inv @ world
+
+            proxy.localizer = SyntheticLocalizer(
+                PlaceClasses(proxy.history.poses),
+                tcfg.p_error,
+                truth,
+                np.random.default_rng([seed, target_id, 11]),
+            )
+            client = TeacherClient(InProcessTransport(proxy))
+            # The teacher's side (recording, structuring its history) is done before the
+            # student sets out and shared by every episode on it: not the episode's time.
+            t0 = time.perf_counter()
         student = Student(
-            self.sim, self.target_code(target_id), self.matcher, acfg, self.config, rng
+            self.sim, self.target_code(target_id), self.matcher, acfg, self.config, rng, client
         )
         first = self.sim.reset(episode.student_start)
         trace = student.run(target_id, first)
@@ -105,4 +191,14 @@ class EpisodeRunner:
             trace.success,
             trace.steps,
         )
-        return EpisodeOutcome(episode, method, metrics, trace, student, time.perf_counter() - t0)
+        return EpisodeOutcome(
+            episode,
+            method,
+            metrics,
+            trace,
+            student,
+            time.perf_counter() - t0,
+            tcfg.p_error if method == "proposed" else None,
+            client.bytes_up if client else 0,
+            client.bytes_down if client else 0,
+        )

@@ -1,1 +1,1 @@
-"""transfer layer of connav."""
+"""Knowledge transfer: messages, the student proxy, localisers, transports."""

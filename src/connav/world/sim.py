@@ -89,6 +89,9 @@ class IndoorSim(Simulator):
         self._pose_world: SE2 | None = None
         self._start_world: SE2 | None = None
         self._detector_dirs = detector_fan(self.config).astype(np.float32)
+        # Ground truth of the latest rendered views, for evaluation devices only.
+        self.keep_recent = 16
+        self.recent_views: list[tuple[np.ndarray, SE2]] = []
 
     # ------------------------------------------------------------------ ground truth
     def true_pose_world(self) -> SE2:
@@ -141,7 +144,24 @@ class IndoorSim(Simulator):
 
     def _observation(self, collided: bool) -> Observation:
         view = self.renderer.render(self.true_pose_world(), self.config.camera)
-        return Observation(view.rgb, view.depth_m, self.pose_in_own_frame(), collided)
+        obs = Observation(view.rgb, view.depth_m, self.pose_in_own_frame(), collided)
+        self.recent_views.append((view.rgb, self.true_pose_world()))
+        del self.recent_views[: -self.keep_recent]
+        return obs
+
+    def true_pose_of_view(self, rgb: np.ndarray) -> SE2 | None:
+        """Ground truth for evaluation devices (the synthetic localiser): the true world pose
+        of the recent rendered view that ``rgb`` is (closest by mean absolute difference, so a
+        JPEG round trip still finds it); None if no recent view is close."""
+        if not self.recent_views:
+            return None
+        q = np.asarray(rgb, dtype=np.int16)
+        cands = [(v, p) for v, p in self.recent_views if v.shape == q.shape]
+        if not cands:
+            return None
+        diff = [float(np.abs(v.astype(np.int16) - q).mean()) for v, _ in cands]
+        k = int(np.argmin(diff))
+        return cands[k][1] if diff[k] <= 8.0 else None
 
 
 def detector_fan(config: WorldConfig, step_deg: float = 1.0) -> np.ndarray:

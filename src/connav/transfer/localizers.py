@@ -1,0 +1,134 @@
+"""Self-localisation on the teacher's map: where does the student's view stand in the
+teacher's frame? The answer is the top-N place hypotheses (SE2 poses of the view in the
+teacher frame, with scores), or ``novel``.
+
+Place classes (the paper's): the teacher's view poses binned on a 1 m grid × 45° headings
+(:class:`PlaceClasses`); a class's pose is the mean of the teacher's view poses in it.
+
+:class:`SyntheticLocalizer` is the paper's experiment device; it **reads ground truth** (the
+student view's true pose in the teacher's frame, from a callback the simulator side supplies).
+With probability ``1 − P^E`` its top-1 answer is the oracle's class, otherwise a uniformly
+random *other* known class (so the measured top-1 failure rate is P^E). A view whose true class
+the teacher never visited is ``novel``. The other N − 1 hypotheses are the known classes
+nearest to the top-1 class (position, then heading): the confusions a place classifier makes
+are mostly with neighbouring places. Scores are ``1/rank``, normalised to sum to 1.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from connav.errors import ConnavError
+from connav.geometry import SE2
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    pose: SE2  # the student's view in the teacher frame
+    score: float
+
+
+@dataclass(frozen=True)
+class LocalizeResult:
+    hypotheses: tuple[Hypothesis, ...]  # empty when novel
+
+    @property
+    def novel(self) -> bool:
+        return not self.hypotheses
+
+
+class PlaceClasses:
+    """Place classes of a teacher trajectory: ``cell_m`` grid × ``360 / heading_bins`` degrees."""
+
+    def __init__(self, poses_xyyaw: np.ndarray, cell_m: float = 1.0, heading_bins: int = 8):
+        p = np.asarray(poses_xyyaw, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+            raise ConnavError(f"place classes need (N, 3) poses, got {p.shape}")
+        self.cell_m = cell_m
+        self.heading_bins = heading_bins
+        keys = self.keys_of(p)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        self.keys = uniq  # (C, 3) int: ix, iy, heading bin
+        self.view_class = inverse  # (N,) class of each teacher view
+        n = len(uniq)
+        xy = np.zeros((n, 2))
+        np.add.at(xy, inverse, p[:, :2])
+        counts = np.bincount(inverse, minlength=n)[:, None]
+        xy /= counts
+        s = np.bincount(inverse, weights=np.sin(p[:, 2]), minlength=n)
+        c = np.bincount(inverse, weights=np.cos(p[:, 2]), minlength=n)
+        self.poses = np.column_stack([xy, np.arctan2(s, c)])  # (C, 3) mean pose of each class
+        self._index = {tuple(k): i for i, k in enumerate(uniq.tolist())}
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def keys_of(self, poses_xyyaw: np.ndarray) -> np.ndarray:
+        p = np.atleast_2d(np.asarray(poses_xyyaw, dtype=np.float64))
+        ix = np.floor(p[:, 0] / self.cell_m).astype(np.int64)
+        iy = np.floor(p[:, 1] / self.cell_m).astype(np.int64)
+        width = 2 * math.pi / self.heading_bins
+        ih = np.round(p[:, 2] / width).astype(np.int64) % self.heading_bins
+        return np.stack([ix, iy, ih], axis=1)
+
+    def class_of(self, pose: SE2) -> int | None:
+        """The class index of a pose, or ``None`` if the teacher never viewed from there."""
+        key = tuple(self.keys_of(np.array(pose.as_tuple()))[0].tolist())
+        return self._index.get(key)
+
+    def neighbours(self, k: int) -> np.ndarray:
+        """All class indices ordered by distance to class ``k`` (itself first): grid distance,
+        then heading-bin distance."""
+        d_xy = np.hypot(*(self.keys[:, :2] - self.keys[k, :2]).T)
+        dh = np.abs(self.keys[:, 2] - self.keys[k, 2])
+        dh = np.minimum(dh, self.heading_bins - dh)
+        return np.lexsort((np.arange(len(self)), dh, d_xy))
+
+
+class SyntheticLocalizer:
+    """The paper's synthetic localiser (reads ground truth through ``true_view_in_teacher``:
+    the query image → the true pose of that view in the teacher frame, or None if unknown,
+    which answers ``novel``)."""
+
+    def __init__(
+        self,
+        places: PlaceClasses,
+        p_error: float,
+        true_view_in_teacher: Callable[[np.ndarray | None], SE2 | None],
+        rng: np.random.Generator,
+        top_n: int = 5,
+    ) -> None:
+        if not 0.0 <= p_error <= 1.0 or not math.isfinite(p_error):
+            raise ConnavError(f"P^E must be in [0, 1], got {p_error}")
+        self.places = places
+        self.p_error = p_error
+        self.true_view_in_teacher = true_view_in_teacher
+        self.rng = rng
+        self.top_n = top_n
+
+    def localize(self, image: np.ndarray | None = None) -> LocalizeResult:
+        pose = self.true_view_in_teacher(image)
+        truth = None if pose is None else self.places.class_of(pose)
+        if truth is None:
+            return LocalizeResult(())
+        top = truth
+        n = len(self.places)
+        # Draw both numbers every call so the stream does not depend on the outcome.
+        fail = self.rng.random() < self.p_error
+        other = int(self.rng.integers(max(n - 1, 1)))
+        if fail and n > 1:
+            top = other if other < truth else other + 1
+        order = self.places.neighbours(top)[: self.top_n]
+        w = 1.0 / np.arange(1, len(order) + 1)
+        w /= w.sum()
+        return LocalizeResult(
+            tuple(
+                Hypothesis(SE2(*self.places.poses[k]), float(s))
+                for k, s in zip(order.tolist(), w.tolist())
+            )
+        )

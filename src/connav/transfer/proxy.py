@@ -1,0 +1,174 @@
+"""The student proxy: a plug-in on the teacher that reads its history and answers two queries.
+
+``StudentProxy(history, matcher, localizer)`` structures the history once — the cell head's
+codes of every view (cached next to a history folder in ``.connav/``, keyed by the head and
+the files' hashes) and each view's coverage geometry — and then answers:
+
+* **object map**: a target code (or image) → the query-based object map over the teacher's
+  history, in the teacher's frame, sparsified (top ``top_k`` cells with p ≥ 0.5);
+* **localize**: a student view image → the localiser's hypotheses, or ``novel``.
+
+:meth:`StudentProxy.handle` takes request bytes and always returns reply bytes (an ``error``
+reply for anything malformed); replies never carry the history's images or embeddings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+from typing import Protocol
+
+import numpy as np
+from PIL import Image
+
+from connav.data.history import History
+from connav.errors import ConnavError
+from connav.geometry import GridSpec
+from connav.mapping.codec import SparseMap, sparsify
+from connav.mapping.object_map import ObjectMap, ObjectMapConfig, ViewGeometry
+from connav.perception.cellhead import CellMatcher
+from connav.transfer.localizers import LocalizeResult
+from connav.transfer.messages import (
+    ErrorReply,
+    LocalizeQuery,
+    LocalizeReply,
+    Message,
+    MessageError,
+    ObjectMapQuery,
+    ObjectMapReply,
+    decode,
+    encode,
+)
+
+MAX_IMAGE_SIDE_PX = 2048
+
+
+class Localizer(Protocol):
+    def localize(self, image: np.ndarray) -> LocalizeResult: ...
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """PNG/JPEG bytes → uint8 RGB ``(H, W, 3)``; :class:`MessageError` if it is not one."""
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            if max(im.size) > MAX_IMAGE_SIDE_PX:
+                raise MessageError(f"image of {im.size} px exceeds {MAX_IMAGE_SIDE_PX} px a side")
+            return np.asarray(im.convert("RGB"))
+    except MessageError:
+        raise
+    except Exception as exc:  # PIL raises many types on garbage
+        raise MessageError(f"not a PNG/JPEG image: {exc}") from None
+
+
+def encode_image(rgb: np.ndarray, quality: int = 90) -> bytes:
+    """uint8 RGB → JPEG bytes (a 128² view: ~3 KB, a third of its PNG)."""
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+class StudentProxy:
+    def __init__(
+        self,
+        history: History,
+        matcher: CellMatcher,
+        localizer: Localizer | None = None,
+        map_config: ObjectMapConfig | None = None,
+        top_k: int = 256,
+        margin_m: float = 4.0,
+    ) -> None:
+        if history.depth_m is None:
+            raise ConnavError("the proxy's object map needs the history's depth images")
+        self.history = history
+        self.matcher = matcher
+        self.localizer = localizer
+        self.top_k = top_k
+        xy = history.poses[:, :2]
+        self.grid = GridSpec.covering(xy.min(axis=0), xy.max(axis=0), 0.1, margin_m)
+        self.map_config = map_config or ObjectMapConfig()
+        self.codes = self._codes()
+        shape = self.codes.shape[1:3]
+        om = ObjectMap(self.grid, history.camera, self.map_config)
+        depth = history.depth_m
+        self.geometry: list[ViewGeometry] = [
+            om.view_geometry(depth[i], history.pose(i), (shape[0], shape[1]))
+            for i in range(len(history))
+        ]
+
+    # ------------------------------------------------------------------ structuring
+    def _cache_key(self) -> str:
+        h = hashlib.sha256()
+        h.update(repr(sorted(self.matcher.head.state_dict().keys())).encode())
+        for v in self.matcher.head.state_dict().values():
+            h.update(v.numpy().tobytes())
+        h.update(self.matcher.head.config.backbone.encode())
+        for p in self.history.image_paths:
+            h.update(p.name.encode())
+            h.update(hashlib.sha256(p.read_bytes()).digest())
+        return h.hexdigest()[:16]
+
+    def _codes(self) -> np.ndarray:
+        folder = self.history.folder
+        path = None
+        if folder is not None:
+            path = folder / ".connav" / f"codes-{self._cache_key()}.npy"
+            if path.is_file():
+                return np.load(path).astype(np.float32)
+        codes = self.matcher.view_codes(self.history.rgb)
+        if path is not None:
+            from connav.fileio import atomic_write_many
+
+            path.parent.mkdir(exist_ok=True)
+            buf = io.BytesIO()
+            np.save(buf, codes.astype(np.float16))
+            atomic_write_many({path: buf.getvalue()})
+        return codes
+
+    # ------------------------------------------------------------------ queries
+    def object_map(self, target_code: np.ndarray) -> SparseMap:
+        code = np.asarray(target_code, dtype=np.float32)
+        if code.shape != (self.matcher.head.config.out_dim,):
+            raise MessageError(
+                f"target code has {code.size} values, this proxy's head uses "
+                f"{self.matcher.head.config.out_dim}"
+            )
+        norm = float(np.linalg.norm(code))
+        if not math.isfinite(norm) or norm < 1e-6:
+            raise MessageError("target code must be a non-zero finite vector")
+        sims = self.matcher.scores(code / norm, self.codes)
+        om = ObjectMap(self.grid, self.history.camera, self.map_config)
+        for s, g in zip(sims, self.geometry):
+            om.add_view(None, None, s, geometry=g)
+        prob = np.where(om.covered(), om.probability(), 0.0)
+        return sparsify(prob, self.grid, self.top_k, 0.5)
+
+    def localize(self, image: np.ndarray) -> LocalizeResult:
+        if self.localizer is None:
+            raise MessageError("this proxy has no localiser")
+        return self.localizer.localize(image)
+
+    def answer(self, msg: Message) -> Message:
+        if isinstance(msg, ObjectMapQuery):
+            if msg.code is not None:
+                code = msg.code
+            else:
+                code = self.matcher.target_code(decode_image(msg.image or b""))[0]
+            return ObjectMapReply(msg.request_id, self.object_map(code))
+        if isinstance(msg, LocalizeQuery):
+            res = self.localize(decode_image(msg.image))
+            hyps = tuple((*h.pose.as_tuple(), h.score) for h in res.hypotheses)
+            return LocalizeReply(msg.request_id, hyps)
+        return ErrorReply(
+            msg.request_id, "the proxy answers only object_map_query and localize_query"
+        )
+
+    def handle(self, request: bytes) -> bytes:
+        """One request → one reply, never raising for a bad request."""
+        rid = 0
+        try:
+            msg = decode(request)
+            rid = msg.request_id
+            return encode(self.answer(msg))
+        except MessageError as exc:
+            return encode(ErrorReply(rid, str(exc)))

@@ -1,0 +1,75 @@
+"""Place classes and the synthetic localiser (P^E)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from connav.errors import ConnavError
+from connav.geometry import SE2
+from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+
+
+def _trajectory() -> np.ndarray:
+    """A 10 m straight drive east (yaw 0) then 5 m north (yaw π/2), a view every 0.25 m."""
+    east = np.column_stack([np.arange(0, 10, 0.25), np.full(40, 0.5), np.zeros(40)])
+    north = np.column_stack(
+        [np.full(20, 10.2), np.arange(0.5, 5.5, 0.25), np.full(20, math.pi / 2)]
+    )
+    return np.concatenate([east, north])
+
+
+def test_place_classes_by_hand() -> None:
+    places = PlaceClasses(_trajectory())
+    # 10 cells × heading 0 along the drive east, 6 (y 0.5 … 5.25) × heading bin 2 going north.
+    assert len(places) == 16
+    k = places.class_of(SE2(3.6, 0.2, 0.1))
+    assert k is not None
+    assert places.keys[k].tolist() == [3, 0, 0]
+    np.testing.assert_allclose(places.poses[k], [3.375, 0.5, 0.0])  # mean of 3.0..3.75
+    assert places.class_of(SE2(3.6, 0.2, math.pi)) is None  # never faced west there
+    assert places.class_of(SE2(-4.0, 0.2, 0.0)) is None
+
+
+def test_neighbours_come_nearest_first() -> None:
+    places = PlaceClasses(_trajectory())
+    k = places.class_of(SE2(5.5, 0.5, 0.0))
+    assert k is not None
+    order = places.neighbours(k)
+    assert order[0] == k
+    xs = sorted(places.keys[order[1:3], 0].tolist())
+    assert xs == [4, 6]
+
+
+@pytest.mark.parametrize("p_error", [0.0, 0.2, 0.5, 1.0])
+def test_failure_rate_matches_p_error(p_error: float) -> None:
+    traj = _trajectory()
+    places = PlaceClasses(traj)
+    rng = np.random.default_rng(3)
+    truth_rng = np.random.default_rng(4)
+    current = {"pose": SE2()}
+    loc = SyntheticLocalizer(places, p_error, lambda _img: current["pose"], rng)
+    n, fails = 4000, 0
+    for _ in range(n):
+        p = traj[int(truth_rng.integers(len(traj)))]
+        current["pose"] = SE2(*p)
+        res = loc.localize()
+        assert not res.novel and len(res.hypotheses) == 5
+        top = places.class_of(res.hypotheses[0].pose)
+        fails += top != places.class_of(current["pose"])
+        assert math.isclose(sum(h.score for h in res.hypotheses), 1.0)
+    rate = fails / n
+    sigma = math.sqrt(max(p_error * (1 - p_error), 1e-12) / n)
+    assert abs(rate - p_error) <= 4 * sigma + 1e-12, rate
+
+
+def test_unvisited_places_are_novel_and_bad_p_error_refused() -> None:
+    places = PlaceClasses(_trajectory())
+    loc = SyntheticLocalizer(
+        places, 0.0, lambda _img: SE2(20.0, 20.0, 0.0), np.random.default_rng(0)
+    )
+    assert loc.localize().novel
+    with pytest.raises(ConnavError, match=r"P\^E must be in \[0, 1\]"):
+        SyntheticLocalizer(places, 1.5, lambda _img: SE2(), np.random.default_rng(0))
