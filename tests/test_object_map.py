@@ -26,7 +26,7 @@ from scipy.special import expit
 from connav.config import CameraConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2, GridSpec
-from connav.mapping.object_map import COSINE_MAP_CONFIG, ObjectMap, ObjectMapConfig
+from connav.mapping.object_map import COSINE_MAP_CONFIG, ObjectMap, ObjectMapConfig, StackedViews
 from connav.perception.similarity import (
     cell_similarity,
     column_similarity,
@@ -471,3 +471,27 @@ def test_logit_calibration_by_hand() -> None:
     # Adding a second view leaves the first view's evidence unchanged where they do not overlap.
     om.add_view(wall(2.0), SE2(0.0, 0.0, math.pi), sims)
     assert om.logodds()[rc[0], rc[1]] == lo[rc[0], rc[1]]
+
+
+@fast
+@given(
+    st.integers(0, 10_000),
+    st.sampled_from(["bearing", "paper"]),
+    st.sampled_from(["logit", "zscore"]),
+)
+def test_stacked_views_equal_view_by_view(seed: int, estimator: str, calibration: str) -> None:
+    rng = np.random.default_rng(seed)
+    cfg = ObjectMapConfig(estimator=estimator, calibration=calibration)
+    om = ObjectMap(GRID, CAM, cfg)
+    geoms, sims = [], []
+    for _ in range(6):
+        pose = SE2(*rng.uniform(-2, 2, size=2), rng.uniform(-math.pi, math.pi))
+        depth = rng.uniform(0.5, 4.0, size=(H, W)).astype(np.float32)
+        s = rng.normal(0, 4, size=(2, 4)).astype(np.float32)
+        g = om.view_geometry(depth, pose, (2, 4))
+        om.add_view(None, None, s, geometry=g)
+        geoms.append(g)
+        sims.append(s)
+    lo, covered = StackedViews(GRID, cfg, geoms).logodds(np.stack(sims))
+    np.testing.assert_allclose(lo, om.logodds(), atol=1e-4)
+    assert np.array_equal(covered, om.covered())

@@ -33,6 +33,8 @@ episode_app = typer.Typer(no_args_is_help=True, help="Run object-navigation epis
 app.add_typer(episode_app, name="episode")
 head_app = typer.Typer(no_args_is_help=True, help="Train and measure the per-cell target head.")
 app.add_typer(head_app, name="head")
+history_app = typer.Typer(no_args_is_help=True, help="Record and check teacher histories.")
+app.add_typer(history_app, name="history")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -69,6 +71,11 @@ def parse_pose(text: str) -> SE2:
     if not all(math.isfinite(v) for v in (x, y, yaw)):
         raise ConnavError(f"pose must be finite, got {text!r}")
     return SE2(x, y, yaw)
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    q = np.clip(p, 1e-4, 1 - 1e-4)
+    return np.log(q / (1 - q)).astype(np.float32)
 
 
 def _fail(exc: Exception) -> None:
@@ -311,14 +318,87 @@ def head_eval(
         typer.echo(json.dumps({**row, **sc.summary()}))
 
 
+@history_app.command("record")
+def history_record(
+    scene: Annotated[Path, typer.Option(help="Scene folder.")],
+    out: Annotated[Path, typer.Option(help="New history folder to write.")],
+    target: Annotated[
+        int | None, typer.Option(help="The episode's target id (omit with --tour).")
+    ] = None,
+    scenario: Annotated[str, typer.Option(help="start | start_goal")] = "start",
+    seed: Annotated[int, typer.Option(help="Episode (or tour) seed.")] = 0,
+    tour: Annotated[bool, typer.Option(help="Record one tour of the house instead.")] = False,
+    camera_px: Annotated[int, typer.Option(help="The teacher camera's side [px].")] = 224,
+) -> None:
+    """Record a teacher's history (views, depth, poses in its own frame) from the simulator."""
+    import dataclasses
+
+    from connav.data.episodes import make_episode
+    from connav.data.history import write_history
+    from connav.data.tour import teacher_tour
+
+    try:
+        if camera_px < 32:
+            raise ConnavError(f"--camera-px must be at least 32, got {camera_px}")
+        if out.exists():
+            raise ConnavError(f"{out} exists already; choose a new folder")
+        cfg, sc, renderer, nav = _load_world(scene)
+        if tour:
+            world = teacher_tour(nav, seed)
+        else:
+            if target is None:
+                raise ConnavError("give --target ID (or --tour)")
+            world = make_episode(sc, nav, renderer, target, scenario, seed, cfg).teacher_path
+        cam = dataclasses.replace(cfg.camera, width_px=camera_px, height_px=camera_px)
+        poses = [SE2(*p) for p in world]
+        views = [renderer.render(p, cam) for p in poses]
+        start_inv = poses[0].inverse()
+        own = np.array([(start_inv @ p).as_tuple() for p in poses])
+        write_history(
+            out,
+            own,
+            np.stack([v.rgb for v in views]),
+            np.stack([v.depth_m for v in views]),
+            cam,
+        )
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {out}: {len(own)} views at {camera_px} px")
+
+
+@history_app.command("check")
+def history_check(folder: Annotated[Path, typer.Argument(help="History folder.")]) -> None:
+    """Validate a history folder (table, camera, every image); print a summary."""
+    from connav.data.history import load_history
+
+    try:
+        h = load_history(folder)
+        _ = h.rgb
+        depth = h.depth_m
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(
+        json.dumps(
+            {
+                "views": len(h),
+                "camera_px": [h.camera.width_px, h.camera.height_px],
+                "depth": depth is not None,
+                "path_m": float(np.hypot(*np.diff(h.poses[:, :2], axis=0).T).sum()),
+            }
+        )
+    )
+
+
 @episode_app.command("run")
 def episode_run(
     scene: Annotated[Path, typer.Option(help="Scene folder.")],
     target: Annotated[int, typer.Option(help="Target object id.")],
     scenario: Annotated[str, typer.Option(help="start | start_goal")],
-    method: Annotated[str, typer.Option(help="wo_merge | frontier")],
+    method: Annotated[str, typer.Option(help="wo_merge | frontier | proposed")],
     out: Annotated[Path, typer.Option(help="Output folder (metrics.json, episode.png).")],
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
+    localizer: Annotated[str, typer.Option(help="proposed: the localiser.")] = "synthetic",
+    pe: Annotated[float, typer.Option(help="proposed: P^E of the synthetic localiser.")] = 0.0,
     gif: Annotated[bool, typer.Option(help="Also write episode.gif of the run.")] = False,
     start: Annotated[
         str | None, typer.Option(help="Student start X,Y,YAW (world) instead of the generated one.")
@@ -326,7 +406,7 @@ def episode_run(
 ) -> None:
     """Run one episode; write metrics.json and episode.png."""
     from connav import viz
-    from connav.eval.episode import METHODS, EpisodeRunner
+    from connav.eval.episode import METHODS, EpisodeRunner, TransferConfig
     from connav.fileio import atomic_write_many
     from connav.world.scene import Scene
 
@@ -336,15 +416,18 @@ def episode_run(
         if scenario not in ("start", "start_goal"):
             raise ConnavError(f"unknown scenario {scenario!r} (known: start, start_goal)")
         start_pose = parse_pose(start) if start is not None else None
+        transfer = TransferConfig(localizer=localizer, p_error=pe)
         runner = EpisodeRunner(Scene.load(scene))
-        res = runner.run(target, scenario, method, seed, student_start=start_pose)
+        res = runner.run(
+            target, scenario, method, seed, student_start=start_pose, transfer=transfer
+        )
         st, tr, ep = res.student, res.trace, res.episode
         target_own = ep.student_start.inverse().apply(runner.scene.object(target).centre[:2])
         fig = viz.episode_figure(
             st.grid,
             st.occupancy.occupied,
             st.occupancy.free,
-            st.object_map.logodds(),
+            st.object_map.logodds() if method != "proposed" else _logit(st.primary()),
             np.array(tr.poses_own),
             np.array(tr.subgoals_own).reshape(-1, 2),
             target_own,
@@ -371,6 +454,7 @@ def episode_batch(
     targets: Annotated[str, typer.Option(help="'all' or comma-separated target ids.")] = "all",
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
     workers: Annotated[int, typer.Option(help="Processes (default: all cores).")] = 0,
+    pe: Annotated[str, typer.Option(help="proposed: comma-separated P^E values.")] = "0",
 ) -> None:
     """Run every (target, scenario, method) episode of a scene; print the summary."""
     from connav.eval.batch import run_batch, summarise
@@ -397,7 +481,14 @@ def episode_batch(
             for t in ids:
                 if not sc_obj.object(t).is_target:
                     raise ConnavError(f"object {t} is not a target")
-        rows = run_batch(scene, ids, sc, me, seed, out, workers or None)
+        try:
+            pes = [float(v) for v in pe.split(",") if v.strip()]
+        except ValueError:
+            raise ConnavError(f"--pe must be comma-separated numbers, got {pe!r}") from None
+        for v in pes:
+            if not 0.0 <= v <= 1.0:
+                raise ConnavError(f"--pe values must be in [0, 1], got {v}")
+        rows = run_batch(scene, ids, sc, me, seed, out, workers or None, pes)
     except (ConnavError, OSError) as exc:
         _fail(exc)
     for row in summarise(rows):

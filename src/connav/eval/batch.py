@@ -29,9 +29,19 @@ def _init(scene_dir: str) -> None:
     _RUNNER = EpisodeRunner(Scene.load(scene_dir))
 
 
-def _one(task: tuple[int, str, str, int]) -> dict[str, Any]:
-    target, scenario, method, seed = task
-    return _RUNNER.run(target, scenario, method, seed).record()
+Task = tuple[int, str, str, int, float | None]
+
+
+def _one(task: Task) -> dict[str, Any]:
+    from connav.eval.episode import TransferConfig
+
+    target, scenario, method, seed, p_e = task
+    transfer = TransferConfig(p_error=p_e) if p_e is not None else None
+    return _RUNNER.run(target, scenario, method, seed, transfer=transfer).record()
+
+
+def _key(r: dict[str, Any]) -> Task:
+    return (r["target_id"], r["scenario"], r["method"], r["seed"], r.get("p_e"))
 
 
 def run_batch(
@@ -42,17 +52,27 @@ def run_batch(
     seed: int,
     out: Path,
     workers: int | None = None,
+    p_errors: list[float] | None = None,
 ) -> list[dict[str, Any]]:
-    tasks = [(t, s, m, seed) for t in target_ids for s in scenarios for m in methods]
+    """Every (target, scenario, method) episode, and for ``proposed`` one per P^E of
+    ``p_errors`` (default ``[0.0]``)."""
+    pes: list[float] = p_errors if p_errors is not None else [0.0]
+    tasks: list[Task] = [
+        (t, s, m, seed, pe)
+        for t in target_ids
+        for s in scenarios
+        for m in methods
+        for pe in (pes if m == "proposed" else [None])
+    ]
     n = workers or os.cpu_count() or 1
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")  # rows so far: a rerun resumes from them
-    done: dict[tuple[int, str, str, int], dict[str, Any]] = {}
+    done: dict[Task, dict[str, Any]] = {}
     if partial.exists():
         for line in partial.read_text().splitlines():
             try:
                 r = json.loads(line)
-                done[(r["target_id"], r["scenario"], r["method"], r["seed"])] = r
+                done[_key(r)] = r
             except (json.JSONDecodeError, KeyError, TypeError):
                 continue  # a line cut short by a kill: run that episode again
     todo = [t for t in tasks if t not in done]
@@ -84,22 +104,27 @@ def run_batch(
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Success rate and mean SPL per (scenario, method)."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    """Success rate, mean SPL and bytes per (scenario, method, P^E)."""
+    groups: dict[tuple[str, str, float], list[dict[str, Any]]] = {}
     for r in rows:
-        groups.setdefault((r["scenario"], r["method"]), []).append(r)
+        pe = r.get("p_e")
+        groups.setdefault((r["scenario"], r["method"], -1.0 if pe is None else pe), []).append(r)
     out = []
-    for (scenario, method), rs in sorted(groups.items()):
+    for (scenario, method, pe), rs in sorted(groups.items()):
         out.append(
             {
                 "scenario": scenario,
                 "method": method,
+                "p_e": None if pe < 0 else pe,
                 "episodes": len(rs),
                 "success": sum(r["success"] for r in rs) / len(rs),
                 "spl": sum(r["spl"] for r in rs) / len(rs),
                 "spl_geodesic": sum(r["spl_geodesic"] for r in rs) / len(rs),
                 "soft_spl": sum(r["soft_spl"] for r in rs) / len(rs),
                 "mean_wall_s": sum(r["wall_s"] for r in rs) / len(rs),
+                "bytes_per_episode": sum(r.get("bytes_up", 0) + r.get("bytes_down", 0) for r in rs)
+                / len(rs),
+                "bytes_down_per_episode": sum(r.get("bytes_down", 0) for r in rs) / len(rs),
             }
         )
     return out

@@ -123,7 +123,55 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
             _result(f"embed one view {px}x{px} (efficientnet_lite0, batch 32)", per_view)
         )
     results.extend(_navigation_benchmarks(scene, quick))
+    results.extend(_proxy_benchmarks(scene, quick))
     return results
+
+
+def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
+    """The proxy's object-map answer on a long history (a tour's first 1,000 views at 224 px,
+    codes cached), and its reply size."""
+    import dataclasses
+
+    from connav.data.history import History
+    from connav.data.tour import teacher_tour
+    from connav.eval.episode import EpisodeRunner
+    from connav.geometry import SE2
+    from connav.transfer.messages import ObjectMapQuery, encode
+    from connav.transfer.proxy import StudentProxy
+    from connav.world.scene import Scene
+
+    assert isinstance(scene, Scene)
+    runner = EpisodeRunner(scene)
+    n = 300 if quick else 1000
+    poses = teacher_tour(runner.sim.nav, 0)[:n]
+    cam = dataclasses.replace(runner.config.camera, width_px=224, height_px=224)
+    views = [runner.sim.renderer.render(SE2(*p), cam) for p in poses]
+    history = History(
+        np.arange(len(poses), dtype=np.float64),
+        poses,
+        [""] * len(poses),
+        cam,
+        [],
+        None,
+        None,
+        np.stack([v.rgb for v in views]),
+        np.stack([v.depth_m for v in views]),
+    )
+    proxy = StudentProxy(history, runner.matcher)
+    targets = [o.id for o in scene.targets][:20]
+    codes = [runner.target_code(t) for t in targets]
+    it = iter(codes * 10)
+    times = time_it(lambda: proxy.object_map(next(it)), len(codes))
+    sizes = [len(proxy.handle(encode(ObjectMapQuery(1, code=c)))) for c in codes]
+    dense = proxy.grid.rows * proxy.grid.cols * 4
+    return [
+        _result(
+            f"proxy object-map answer ({len(poses)}-view history, codes cached)",
+            times,
+            f"reply median {int(np.median(sizes))} B (min {min(sizes)}, max {max(sizes)}) "
+            f"for 20 targets; dense float32 map {dense // 1024} KB",
+        )
+    ]
 
 
 def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:

@@ -19,7 +19,7 @@ from connav.data.episodes import SCENARIOS, Episode, make_episode
 from connav.data.history import History
 from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
-from connav.geometry import SE2
+from connav.geometry import SE2, GridSpec
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import CellMatcher
 from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
@@ -64,6 +64,11 @@ class EpisodeOutcome:
     p_error: float | None = None
     bytes_up: int = 0
     bytes_down: int = 0
+    # Ground truth, for the figures only: the distance [m] from the best cell of the teacher's
+    # map (its frame) and of the merged teacher channels (the student's frame, last alignment)
+    # to the target; None when there was no map or no alignment.
+    teacher_map_error_m: float | None = None
+    merged_map_error_m: float | None = None
 
     def record(self) -> dict[str, Any]:
         return {
@@ -80,6 +85,8 @@ class EpisodeOutcome:
             "localizations": self.trace.localizations,
             "novel_answers": self.trace.novel_answers,
             "transfer_failed": bool(self.trace.transfer_errors),
+            "teacher_map_error_m": _round(self.teacher_map_error_m),
+            "merged_map_error_m": _round(self.merged_map_error_m),
         }
 
 
@@ -191,14 +198,36 @@ class EpisodeRunner:
             trace.success,
             trace.steps,
         )
+        wall = time.perf_counter() - t0
+        centre = self.scene.object(target_id).centre[:2]
+        t_err = m_err = None
+        if student.teacher_map is not None and len(student.teacher_map.indices):
+            best = _best_xy(student.teacher_map.dense(), student.teacher_map.grid)
+            t_err = float(np.hypot(*(SE2(*episode.teacher_path[0]).apply(best) - centre)))
+        if student.teacher_aligned:
+            merged = np.maximum.reduce(student.teacher_aligned)
+            if merged.max() > 0:
+                best = _best_xy(merged, student.grid)
+                m_err = float(np.hypot(*(episode.student_start.apply(best) - centre)))
         return EpisodeOutcome(
             episode,
             method,
             metrics,
             trace,
             student,
-            time.perf_counter() - t0,
+            wall,
             tcfg.p_error if method == "proposed" else None,
             client.bytes_up if client else 0,
             client.bytes_down if client else 0,
+            t_err,
+            m_err,
         )
+
+
+def _best_xy(values: np.ndarray, grid: GridSpec) -> np.ndarray:
+    rc = np.unravel_index(int(np.argmax(values)), values.shape)
+    return grid.cell_to_world(np.array([rc]))[0]
+
+
+def _round(v: float | None) -> float | None:
+    return None if v is None else round(v, 3)

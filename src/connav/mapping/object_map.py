@@ -274,3 +274,65 @@ class ObjectMap:
         lo = np.where(self.covered(), self.logodds(), -np.inf)
         r, c = np.unravel_index(int(np.argmax(lo)), lo.shape)
         return (int(r), int(c))
+
+
+class StackedViews:
+    """The geometry of many views stacked once, so that the map of any query is a few
+    vectorised steps (the proxy's path: one history, many targets). ``logodds(sims)`` equals
+    adding every view to an :class:`ObjectMap` with the same config (a test checks it)."""
+
+    def __init__(
+        self, grid: GridSpec, config: ObjectMapConfig, geometries: list[ViewGeometry]
+    ) -> None:
+        if not geometries:
+            raise ConnavError("no views to stack")
+        self.grid = grid
+        self.config = config
+        n = [len(g.cells) for g in geometries]
+        self.view = np.repeat(np.arange(len(geometries), dtype=np.int32), n)
+        self.cells = np.concatenate([g.cells for g in geometries]).astype(np.int64)
+        self.dist = np.concatenate([g.dist for g in geometries]).astype(np.float32)
+        self.feat_col = np.concatenate([g.feat_col for g in geometries]).astype(np.int32)
+        self.surf = np.concatenate([g.surf for g in geometries]).astype(np.float32)
+        self.block_range = np.stack([g.block_range for g in geometries]).astype(np.float32)
+        band = config.surface_band_m
+        self._seen_free = self.dist < self.surf - band
+        self._paper_keep = self.dist <= self.surf + band
+
+    def __len__(self) -> int:
+        return len(self.block_range)
+
+    def _g(self, sims: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        if cfg.calibration == "logit":
+            z = sims.astype(np.float64) - cfg.logit_offset
+        else:
+            mu, sd = float(sims.mean()), float(sims.std())
+            z = (sims - mu) / (sd if sd > 1e-9 else 1.0) - cfg.offset_sd
+        return np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
+
+    def logodds(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(logodds, covered)`` on the grid for ``(N, h, w)`` similarities."""
+        cfg = self.config
+        s = np.asarray(sims, dtype=np.float32)
+        if s.ndim != 3 or s.shape[0] != len(self) or s.shape[1:] != self.block_range.shape[1:]:
+            raise ValueError(f"similarities {s.shape} do not match the stacked views")
+        size = self.grid.rows * self.grid.cols
+        if cfg.estimator == "paper":
+            g = self._g(s.reshape(len(s), -1).max(axis=1))
+            keep = self._paper_keep
+            weights = g[self.view[keep]]
+        else:
+            best_row = np.argmax(s, axis=1)  # (N, w)
+            flat = np.take_along_axis(s, best_row[:, None, :], axis=1)[:, 0, :]
+            place = np.take_along_axis(self.block_range, best_row[:, None, :], axis=1)[:, 0, :]
+            target_range = np.minimum(place[self.view, self.feat_col], cfg.radius_m)
+            at_target = np.abs(self.dist - target_range) <= cfg.surface_band_m
+            keep = at_target | self._seen_free
+            g = self._g(flat)
+            ev = np.where(at_target, g[self.view, self.feat_col], -cfg.free_evidence)
+            weights = ev[keep]
+        cells = self.cells[keep]
+        lo = np.bincount(cells, weights=weights, minlength=size).reshape(self.grid.shape)
+        covered = np.bincount(cells, minlength=size).reshape(self.grid.shape) > 0
+        return lo.astype(np.float32), covered

@@ -21,12 +21,13 @@ from typing import Protocol
 
 import numpy as np
 from PIL import Image
+from scipy.special import expit
 
 from connav.data.history import History
 from connav.errors import ConnavError
 from connav.geometry import GridSpec
 from connav.mapping.codec import SparseMap, sparsify
-from connav.mapping.object_map import ObjectMap, ObjectMapConfig, ViewGeometry
+from connav.mapping.object_map import ObjectMap, ObjectMapConfig, StackedViews
 from connav.perception.cellhead import CellMatcher
 from connav.transfer.localizers import LocalizeResult
 from connav.transfer.messages import (
@@ -91,10 +92,14 @@ class StudentProxy:
         shape = self.codes.shape[1:3]
         om = ObjectMap(self.grid, history.camera, self.map_config)
         depth = history.depth_m
-        self.geometry: list[ViewGeometry] = [
-            om.view_geometry(depth[i], history.pose(i), (shape[0], shape[1]))
-            for i in range(len(history))
-        ]
+        self.views = StackedViews(
+            self.grid,
+            self.map_config,
+            [
+                om.view_geometry(depth[i], history.pose(i), (shape[0], shape[1]))
+                for i in range(len(history))
+            ],
+        )
 
     # ------------------------------------------------------------------ structuring
     def _cache_key(self) -> str:
@@ -137,10 +142,8 @@ class StudentProxy:
         if not math.isfinite(norm) or norm < 1e-6:
             raise MessageError("target code must be a non-zero finite vector")
         sims = self.matcher.scores(code / norm, self.codes)
-        om = ObjectMap(self.grid, self.history.camera, self.map_config)
-        for s, g in zip(sims, self.geometry):
-            om.add_view(None, None, s, geometry=g)
-        prob = np.where(om.covered(), om.probability(), 0.0)
+        lo, covered = self.views.logodds(sims)
+        prob = np.where(covered, expit(lo), 0.0)
         return sparsify(prob, self.grid, self.top_k, 0.5)
 
     def localize(self, image: np.ndarray) -> LocalizeResult:

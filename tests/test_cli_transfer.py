@@ -1,0 +1,69 @@
+"""The transfer-side commands: history record/check, head train/eval argument errors, and
+``episode run --method proposed``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from connav.cli import parse_seeds
+from connav.errors import ConnavError
+from test_cli import assert_error, assert_ok, run
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("house0") / "scene"
+    assert_ok(run("scene", "generate", "--seed", 0, "--out", out))
+    return out
+
+
+def test_history_record_and_check(scene_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "hist"
+    r = run("history", "record", "--scene", scene_dir, "--target", 0, "--out", out,
+            "--camera-px", 64)  # fmt: skip
+    assert_ok(r)
+    assert (out / "history.csv").is_file() and (out / "camera.json").is_file()
+    r = run("history", "check", out)
+    assert_ok(r)
+    summary = json.loads(r.stdout)
+    assert summary["camera_px"] == [64, 64] and summary["depth"] and summary["views"] > 5
+    assert_error(run("history", "record", "--scene", scene_dir, "--target", 0, "--out", out),
+                 "exists already")  # fmt: skip
+    assert_error(run("history", "record", "--scene", scene_dir, "--out", tmp_path / "x"),
+                 "--target", absent=(tmp_path / "x",))  # fmt: skip
+    assert_error(run("history", "record", "--scene", scene_dir, "--target", 9999,
+                     "--out", tmp_path / "y"), "9999", absent=(tmp_path / "y",))  # fmt: skip
+    (out / "history.csv").write_text("t,x,y,yaw,action,image\n0,0,0,nan,,images/000000.png\n")
+    assert_error(run("history", "check", out), "row 2", "finite")
+
+
+def test_head_commands_refuse_bad_arguments(tmp_path: Path) -> None:
+    assert_error(run("head", "train", "--out", tmp_path / "h.pt", "--seeds", "5-1"), "seeds")
+    assert_error(run("head", "train", "--out", tmp_path / "h.txt"), ".pt")
+    assert_error(run("head", "eval", "--trajectory", "maze"), "unknown trajectory")
+    assert_error(run("head", "eval", "--weights", tmp_path / "none.pt"), "not found")
+
+
+def test_parse_seeds() -> None:
+    assert parse_seeds("1000-1003") == [1000, 1001, 1002, 1003]
+    assert parse_seeds("3,5, 7") == [3, 5, 7]
+    assert parse_seeds("1-2,9") == [1, 2, 9]
+    for bad in ("", "a-b", "3-1", "1,,x"):
+        with pytest.raises(ConnavError, match="seeds"):
+            parse_seeds(bad)
+
+
+@pytest.mark.slow
+def test_episode_run_proposed(scene_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ep"
+    r = run("episode", "run", "--scene", scene_dir, "--target", 0, "--scenario", "start_goal",
+            "--method", "proposed", "--pe", 0.2, "--out", out)  # fmt: skip
+    assert_ok(r)
+    rec = json.loads((out / "metrics.json").read_text())
+    assert rec["method"] == "proposed" and rec["p_e"] == 0.2 and rec["bytes_down"] > 0
+    assert_error(run("episode", "run", "--scene", scene_dir, "--target", 0, "--scenario", "start",
+                     "--method", "proposed", "--pe", 2, "--out", tmp_path / "z"),
+                 "P^E", absent=(tmp_path / "z",))  # fmt: skip

@@ -1,0 +1,101 @@
+"""Messages: round trips, and every malformed message refused with a MessageError."""
+
+from __future__ import annotations
+
+import cbor2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from connav.geometry import GridSpec
+from connav.mapping.codec import sparsify
+from connav.transfer.messages import (
+    MAX_MESSAGE_BYTES,
+    ErrorReply,
+    LocalizeQuery,
+    LocalizeReply,
+    MessageError,
+    ObjectMapQuery,
+    ObjectMapReply,
+    decode,
+    encode,
+)
+
+
+def test_round_trips() -> None:
+    code = np.linspace(-1, 1, 128).astype(np.float32)
+    q = decode(encode(ObjectMapQuery(7, code=code)))
+    assert isinstance(q, ObjectMapQuery) and q.request_id == 7 and q.code is not None
+    np.testing.assert_allclose(q.code, code, atol=1e-3)  # float16 on the wire
+    # CBOR by hand: map head 1, "v" 2+1, "id" 3+1, "kind" 5 + 17, "code" 5 + 3 + 256, "dim" 4 + 2.
+    assert len(encode(ObjectMapQuery(7, code=code))) == 300
+    img = decode(encode(ObjectMapQuery(8, image=b"\x89PNG...")))
+    assert isinstance(img, ObjectMapQuery) and img.image == b"\x89PNG..."
+    grid = GridSpec(0.0, 0.0, 0.1, 20, 30)
+    v = np.zeros(grid.shape, np.float32)
+    v[4, 5] = 0.9
+    m = decode(encode(ObjectMapReply(9, sparsify(v, grid))))
+    assert isinstance(m, ObjectMapReply) and m.map.indices.tolist() == [4 * 30 + 5]
+    loc = decode(encode(LocalizeReply(3, ((1.0, 2.0, 0.5, 0.6), (1.5, 2.0, 0.5, 0.4)))))
+    assert isinstance(loc, LocalizeReply) and not loc.novel and loc.hypotheses[1][0] == 1.5
+    novel = decode(encode(LocalizeReply(4, ())))
+    assert isinstance(novel, LocalizeReply) and novel.novel
+    assert decode(encode(LocalizeQuery(5, b"jpeg"))) == LocalizeQuery(5, b"jpeg")
+    assert decode(encode(ErrorReply(6, "bad"))) == ErrorReply(6, "bad")
+
+
+def _raw(**d: object) -> bytes:
+    base: dict[str, object] = {"v": 1, "id": 1, "kind": "localize_query", "png": b"x"}
+    base.update(d)
+    return cbor2.dumps({k: v for k, v in base.items() if v is not None})
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (b"\xff\x00garbage", "not CBOR"),
+        (cbor2.dumps([1, 2]), "must be a CBOR map"),
+        (_raw(v=2), "unsupported version 2"),
+        (_raw(v=True), "unsupported version"),
+        (_raw(kind="dump_history"), "unknown kind 'dump_history'"),
+        (_raw(id=-1), "'id' must be an integer"),
+        (_raw(png=b""), "'png' must be non-empty bytes"),
+        (_raw(kind="object_map_query", png=None), "exactly one of 'code' and 'png'"),
+        (_raw(kind="object_map_query", png=None, code=b"\x00" * 6, dim=4), "expected 8"),
+        (_raw(kind="object_map_query", png=None, code=b"\x00\x7c" * 4, dim=4), "non-finite"),
+        (_raw(kind="object_map", map={"grid": [0, 0, 0.1, 2, 2]}), "field 'map': map lacks"),
+        (_raw(kind="localize", hyps=[[0, 0, 0]], novel=False), r"\[x_m, y_m, yaw_rad, score\]"),
+        (_raw(kind="localize", hyps=[[0, 0, float("inf"), 1]], novel=False), "non-finite"),
+        (_raw(kind="localize", hyps=[], novel=False), "'novel' must be true exactly"),
+        (_raw(kind="error"), "'error' must be text"),
+        (b"\x00" * (MAX_MESSAGE_BYTES + 1), "exceeds"),
+    ],
+)
+def test_malformed(data: bytes, message: str) -> None:
+    with pytest.raises(MessageError, match=message):
+        decode(data)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_only_ever_raise_message_error(data: bytes) -> None:
+    try:
+        decode(data)
+    except MessageError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(["v", "id", "kind", "png", "code", "dim", "hyps", "novel", "map", "error"]),
+        st.one_of(st.integers(-5, 5), st.binary(max_size=8), st.text(max_size=8), st.none(),
+                  st.lists(st.floats(allow_nan=True), max_size=5), st.booleans()),
+    )
+)  # fmt: skip
+def test_random_maps_only_ever_raise_message_error(d: dict[str, object]) -> None:
+    try:
+        decode(cbor2.dumps(d))
+    except MessageError:
+        pass

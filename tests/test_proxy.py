@@ -1,0 +1,125 @@
+"""The student proxy on a recorded history folder: cached structuring, small replies that
+carry nothing of the history, error replies for bad requests."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import cbor2
+import numpy as np
+import pytest
+from PIL import Image
+
+from connav.data.episodes import make_episode
+from connav.data.history import load_history, write_history
+from connav.eval.episode import EpisodeRunner
+from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+from connav.transfer.messages import (
+    ErrorReply,
+    LocalizeQuery,
+    LocalizeReply,
+    ObjectMapQuery,
+    ObjectMapReply,
+    decode,
+    encode,
+)
+from connav.transfer.proxy import StudentProxy, encode_image
+from connav.world.targets import target_images
+
+
+@pytest.fixture(scope="module")
+def setup(house, tmp_path_factory):  # type: ignore[no-untyped-def]
+    runner = EpisodeRunner(house.scene, house.config)
+    target = house.scene.targets[0].id
+    ep = make_episode(house.scene, runner.sim.nav, runner.sim.renderer, target, "start", 0)
+    h = runner.teacher_history(ep, 128)
+    folder = tmp_path_factory.mktemp("hist") / "h"
+    write_history(folder, h.poses, h.rgb, h.depth_m, h.camera)
+    return runner, target, folder
+
+
+def test_structuring_is_cached_next_to_the_history(setup, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    runner, _target, folder = setup
+    first = StudentProxy(load_history(folder), runner.matcher)
+    cached = list((folder / ".connav").glob("codes-*.npy"))
+    assert len(cached) == 1
+
+    def boom(*_a: object) -> None:
+        raise AssertionError("the codes were recomputed")
+
+    monkeypatch.setattr(runner.matcher, "view_codes", boom)
+    again = StudentProxy(load_history(folder), runner.matcher)
+    np.testing.assert_allclose(again.codes, first.codes, atol=1e-3)  # float16 on disk
+
+
+def test_object_map_reply_is_small_and_carries_nothing_of_the_history(setup) -> None:  # type: ignore[no-untyped-def]
+    runner, target, folder = setup
+    history = load_history(folder)
+    proxy = StudentProxy(history, runner.matcher)
+    code = runner.target_code(target)
+    reply_bytes = proxy.handle(encode(ObjectMapQuery(3, code=code)))
+    reply = decode(reply_bytes)
+    assert isinstance(reply, ObjectMapReply) and reply.request_id == 3
+    assert 0 < len(reply.map.indices) <= 256
+    assert len(reply_bytes) <= 1024
+    raw = cbor2.loads(reply_bytes)
+    assert set(raw) == {"v", "id", "kind", "map"} and set(raw["map"]) == {"grid", "n", "w", "z"}
+    # No 24-byte run of any history image or of the cached codes is in the reply.
+    rng = np.random.default_rng(0)
+    for blob in (history.rgb.tobytes(), proxy.codes.astype(np.float16).tobytes()):
+        for start in rng.integers(0, len(blob) - 24, size=200):
+            assert blob[start : start + 24] not in reply_bytes
+    # A (lossless) target image works as well as a code: the same map up to the float16
+    # rounding of the code on the wire.
+    obj = runner.scene.object(target)
+    _, images = target_images([obj], runner.sim.nav, runner.sim.renderer, 0)
+    buf = io.BytesIO()
+    Image.fromarray(images[0]).save(buf, format="PNG")
+    by_image = decode(proxy.handle(encode(ObjectMapQuery(4, image=buf.getvalue()))))
+    assert isinstance(by_image, ObjectMapReply)
+    same = np.intersect1d(by_image.map.indices, reply.map.indices)
+    assert len(same) >= 0.8 * max(len(reply.map.indices), len(by_image.map.indices))
+
+
+def test_bad_requests_get_error_replies_and_the_proxy_goes_on(setup) -> None:  # type: ignore[no-untyped-def]
+    runner, target, folder = setup
+    proxy = StudentProxy(load_history(folder), runner.matcher)
+    bad = [
+        b"garbage",
+        encode(ObjectMapQuery(5, code=np.ones(7, np.float32))),  # wrong length
+        encode(ObjectMapQuery(6, code=np.zeros(128, np.float32))),  # zero vector
+        encode(ObjectMapQuery(7, image=b"not an image")),
+        encode(LocalizeQuery(8, encode_image(np.zeros((8, 8, 3), np.uint8)))),  # no localiser
+        encode(ErrorReply(9, "a reply is not a request")),
+    ]
+    for data in bad:
+        reply = decode(proxy.handle(data))
+        assert isinstance(reply, ErrorReply), reply
+        assert reply.error
+    ok = decode(proxy.handle(encode(ObjectMapQuery(10, code=runner.target_code(target)))))
+    assert isinstance(ok, ObjectMapReply)
+
+
+def test_localize_reply(setup) -> None:  # type: ignore[no-untyped-def]
+    runner, _target, folder = setup
+    history = load_history(folder)
+    places = PlaceClasses(history.poses)
+    truth = history.pose(0)
+    loc = SyntheticLocalizer(places, 0.0, lambda _img: truth, np.random.default_rng(0))
+    proxy = StudentProxy(history, runner.matcher, loc)
+    reply = decode(proxy.handle(encode(LocalizeQuery(1, encode_image(history.rgb[0])))))
+    assert isinstance(reply, LocalizeReply) and len(reply.hypotheses) == 5
+    x, y, yaw, _ = reply.hypotheses[0]
+    assert places.class_of(truth) == places.class_of(type(truth)(x, y, yaw))
+    assert len(proxy.handle(encode(LocalizeQuery(2, encode_image(history.rgb[0]))))) < 256
+
+
+def test_the_proxy_needs_depth(setup, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    runner, _target, folder = setup
+    h = load_history(folder)
+    out = write_history(tmp_path / "nodepth", h.poses, h.rgb, None, h.camera)
+    from connav.errors import ConnavError
+
+    with pytest.raises(ConnavError, match="depth"):
+        StudentProxy(load_history(out), runner.matcher)
