@@ -73,3 +73,15 @@ def test_unvisited_places_are_novel_and_bad_p_error_refused() -> None:
     assert loc.localize().novel
     with pytest.raises(ConnavError, match=r"P\^E must be in \[0, 1\]"):
         SyntheticLocalizer(places, 1.5, lambda _img: SE2(), np.random.default_rng(0))
+
+
+def test_a_view_next_to_a_teacher_view_is_not_novel_across_a_cell_border() -> None:
+    places = PlaceClasses(_trajectory())
+    # The drive north runs at x = 10.2 (cell 10). A view at x = 9.95 lies in cell 9, which the
+    # teacher never saw heading north, but 0.25 m from its view at (10.2, 2.0).
+    beside = SE2(9.95, 2.0, math.pi / 2)
+    assert places.class_of(beside) is None
+    k = places.place_of(beside)
+    assert k is not None and places.keys[k].tolist() == [10, 2, 2]
+    assert places.place_of(SE2(9.6, 2.0, math.pi / 2)) is None  # 0.6 m: beyond half a cell
+    assert places.place_of(SE2(9.95, 2.0, math.pi / 2 + 0.5)) is None  # 29° off: beyond half a bin

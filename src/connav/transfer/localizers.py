@@ -63,6 +63,7 @@ class PlaceClasses:
         s = np.bincount(inverse, weights=np.sin(p[:, 2]), minlength=n)
         c = np.bincount(inverse, weights=np.cos(p[:, 2]), minlength=n)
         self.poses = np.column_stack([xy, np.arctan2(s, c)])  # (C, 3) mean pose of each class
+        self.view_poses = p
         self._index = {tuple(k): i for i, k in enumerate(uniq.tolist())}
 
     def __len__(self) -> int:
@@ -80,6 +81,22 @@ class PlaceClasses:
         """The class index of a pose, or ``None`` if the teacher never viewed from there."""
         key = tuple(self.keys_of(np.array(pose.as_tuple()))[0].tolist())
         return self._index.get(key)
+
+    def place_of(self, pose: SE2) -> int | None:
+        """The known place a view at ``pose`` shows: its own class if the teacher visited it,
+        else the class of the nearest teacher view within half a cell and half a heading bin
+        (a view 10 cm from a teacher view must not be ``novel`` because a cell border lies
+        between them); ``None`` otherwise."""
+        k = self.class_of(pose)
+        if k is not None:
+            return k
+        d = np.hypot(self.view_poses[:, 0] - pose.x_m, self.view_poses[:, 1] - pose.y_m)
+        dyaw = np.abs(np.angle(np.exp(1j * (self.view_poses[:, 2] - pose.yaw_rad))))
+        ok = (d <= self.cell_m / 2) & (dyaw <= math.pi / self.heading_bins)
+        if not ok.any():
+            return None
+        i = int(np.argmin(np.where(ok, d, np.inf)))
+        return int(self.view_class[i])
 
     def neighbours(self, k: int) -> np.ndarray:
         """All class indices ordered by distance to class ``k`` (itself first): grid distance,
@@ -113,7 +130,7 @@ class SyntheticLocalizer:
 
     def localize(self, image: np.ndarray | None = None) -> LocalizeResult:
         pose = self.true_view_in_teacher(image)
-        truth = None if pose is None else self.places.class_of(pose)
+        truth = None if pose is None else self.places.place_of(pose)
         if truth is None:
             return LocalizeResult(())
         top = truth
