@@ -334,7 +334,7 @@ def history_record(
     import dataclasses
 
     from connav.data.episodes import make_episode
-    from connav.data.history import write_history
+    from connav.data.history import record_history, write_history
     from connav.data.tour import teacher_tour
 
     try:
@@ -350,20 +350,11 @@ def history_record(
                 raise ConnavError("give --target ID (or --tour)")
             world = make_episode(sc, nav, renderer, target, scenario, seed, cfg).teacher_path
         cam = dataclasses.replace(cfg.camera, width_px=camera_px, height_px=camera_px)
-        poses = [SE2(*p) for p in world]
-        views = [renderer.render(p, cam) for p in poses]
-        start_inv = poses[0].inverse()
-        own = np.array([(start_inv @ p).as_tuple() for p in poses])
-        write_history(
-            out,
-            own,
-            np.stack([v.rgb for v in views]),
-            np.stack([v.depth_m for v in views]),
-            cam,
-        )
+        h = record_history(renderer, world, cam)
+        write_history(out, h.poses, h.rgb, h.depth_m, cam)
     except (ConnavError, OSError) as exc:
         _fail(exc)
-    typer.echo(f"wrote {out}: {len(own)} views at {camera_px} px")
+    typer.echo(f"wrote {out}: {len(h)} views at {camera_px} px")
 
 
 @history_app.command("check")

@@ -16,6 +16,7 @@ checks everything up front and raises one :class:`HistoryError` naming the file 
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import os
@@ -30,6 +31,7 @@ from PIL import Image
 from connav.config import CameraConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2
+from connav.world.render import Renderer
 
 COLUMNS = ("t", "x", "y", "yaw", "action", "image", "depth")
 ACTIONS = (
@@ -197,6 +199,29 @@ def load_history(folder: str | os.PathLike[str]) -> History:
         images,
         depths if has_depth else None,
         folder,
+    )
+
+
+def record_history(renderer: Renderer, poses_world: np.ndarray, camera: CameraConfig) -> History:
+    """Render a teacher's views along ``(N, 3)`` world poses into an in-memory history, in
+    the teacher's own frame (its first pose); actions from consecutive poses."""
+    world = [SE2(*p) for p in poses_world]
+    if not world:
+        raise HistoryError("a history needs at least one pose")
+    views = [renderer.render(p, camera) for p in world]
+    start_inv = world[0].inverse()
+    own = [start_inv @ p for p in world]
+    actions = [""] + [action_between(a, b) for a, b in itertools.pairwise(own)]
+    return History(
+        np.arange(len(own), dtype=np.float64),
+        np.array([p.as_tuple() for p in own]),
+        actions,
+        camera,
+        [],
+        None,
+        None,
+        np.stack([v.rgb for v in views]),
+        np.stack([v.depth_m for v in views]),
     )
 
 

@@ -132,10 +132,9 @@ def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     codes cached), and its reply size."""
     import dataclasses
 
-    from connav.data.history import History
+    from connav.data.history import record_history
     from connav.data.tour import teacher_tour
     from connav.eval.episode import EpisodeRunner
-    from connav.geometry import SE2
     from connav.transfer.messages import ObjectMapQuery, encode
     from connav.transfer.proxy import StudentProxy
     from connav.world.scene import Scene
@@ -145,18 +144,7 @@ def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     n = 300 if quick else 1000
     poses = teacher_tour(runner.sim.nav, 0)[:n]
     cam = dataclasses.replace(runner.config.camera, width_px=224, height_px=224)
-    views = [runner.sim.renderer.render(SE2(*p), cam) for p in poses]
-    history = History(
-        np.arange(len(poses), dtype=np.float64),
-        poses,
-        [""] * len(poses),
-        cam,
-        [],
-        None,
-        None,
-        np.stack([v.rgb for v in views]),
-        np.stack([v.depth_m for v in views]),
-    )
+    history = record_history(runner.sim.renderer, poses, cam)
     proxy = StudentProxy(history, runner.matcher)
     targets = [o.id for o in scene.targets][:20]
     codes = [runner.target_code(t) for t in targets]

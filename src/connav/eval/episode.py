@@ -16,7 +16,7 @@ import numpy as np
 from connav.agent import AgentConfig, EpisodeTrace, Student
 from connav.config import WorldConfig
 from connav.data.episodes import SCENARIOS, Episode, make_episode
-from connav.data.history import History
+from connav.data.history import History, record_history
 from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
@@ -105,21 +105,7 @@ class EpisodeRunner:
     def teacher_history(self, episode: Episode, camera_px: int) -> History:
         """The teacher's history of an episode, in its own frame (its start pose)."""
         cam = dataclasses.replace(self.config.camera, width_px=camera_px, height_px=camera_px)
-        world = [SE2(*p) for p in episode.teacher_path]
-        views = [self.sim.renderer.render(p, cam) for p in world]
-        start_inv = world[0].inverse()
-        own = np.array([(start_inv @ p).as_tuple() for p in world])
-        return History(
-            np.arange(len(own), dtype=np.float64),
-            own,
-            [""] * len(own),
-            cam,
-            [],
-            None,
-            None,
-            np.stack([v.rgb for v in views]),
-            np.stack([v.depth_m for v in views]),
-        )
+        return record_history(self.sim.renderer, episode.teacher_path, cam)
 
     def proxy(self, episode: Episode, transfer: TransferConfig) -> StudentProxy:
         """The proxy over the episode's teacher history (built once per episode and camera)."""
