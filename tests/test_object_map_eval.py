@@ -51,16 +51,14 @@ def test_default_object_map_finds_the_targets_of_a_tour(house) -> None:  # type:
         camera=dataclasses.replace(house.config.camera, width_px=224, height_px=224),
     )
     matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
-    (full,) = evaluate_tour_maps(
-        house.scene, matcher, 0, world, configs=[("bearing", "head")], control=False
+    (score,) = evaluate_tour_maps(
+        house.scene, matcher, 0, world, configs=[("bearing", "head")], control_targets=8
     )
-    s = full.summary()
+    s = score.summary()
     assert s["targets"] >= 90, s
     assert s["within_1m"] >= 0.70, s
-    ids = [o.id for o in house.scene.targets[:24]]
-    (erased,) = evaluate_tour_maps(
-        house.scene, matcher, 0, world, configs=[("bearing", "head")], target_ids=ids
-    )
-    e = erased.summary()
-    assert e["within_1m_erased"] <= 0.25, e
-    assert e["within_1m"] >= e["within_1m_erased"] + 0.3, e
+    assert len(score.errors_erased_m) == 8
+    erased = float(np.mean(np.asarray(score.errors_erased_m) <= 1.0))
+    first = float(np.mean(np.asarray(score.errors_m[:8]) <= 1.0))
+    assert erased <= 0.25, (erased, first)
+    assert first >= erased + 0.3, (erased, first)

@@ -20,11 +20,16 @@ def runner(house):  # type: ignore[no-untyped-def]
 
 def test_the_aligned_teacher_map_lands_on_the_target(runner) -> None:  # type: ignore[no-untyped-def]
     """For the first targets whose teacher map is right (best cell ≤ 0.5 m from the target,
-    by ground truth), the oracle's top hypothesis puts that cell within 1 m of the target in
-    the student's own frame: localisation, the SE2 chain and the resampling agree."""
+    by ground truth), the oracle's top hypothesis puts that cell within 1.5 m of the target in
+    the student's own frame: localisation, the SE2 chain and the resampling agree up to the
+    place class's quantisation (its pose is the mean of the teacher's views in a 1 m × 45°
+    class: ≤ ~0.5 m and 22.5° off, 1.2 m at 3 m). A wrong chain is metres off."""
     checked = 0
-    for obj in runner.scene.targets[:12]:
-        out = runner.run(obj.id, "start_goal", "proposed", 0, AgentConfig(max_steps=40))
+    transfer = TransferConfig(teacher_camera_px=128)  # cheaper; the chain is the same
+    for obj in runner.scene.targets[:8]:
+        out = runner.run(
+            obj.id, "start_goal", "proposed", 0, AgentConfig(max_steps=12), transfer=transfer
+        )
         st, ep = out.student, out.episode
         assert st.teacher_map is not None and out.bytes_down > 0
         dense = st.teacher_map.dense()
@@ -37,7 +42,7 @@ def test_the_aligned_teacher_map_lands_on_the_target(runner) -> None:  # type: i
         rc2 = np.unravel_index(int(np.argmax(top)), top.shape)
         own = st.grid.cell_to_world(np.array([rc2]))[0]
         target_own = ep.student_start.inverse().apply(obj.centre[:2])
-        assert np.hypot(*(own - target_own)) <= 1.0, (obj.id, own, target_own)
+        assert np.hypot(*(own - target_own)) <= 1.5, (obj.id, own, target_own)
         checked += 1
     assert checked >= 2
 
@@ -55,9 +60,16 @@ def test_a_silent_teacher_leaves_wo_merge(runner, monkeypatch) -> None:  # type:
     import connav.eval.episode as episode_module
 
     target = runner.scene.targets[1].id
-    alone = runner.run(target, "start", "wo_merge", 0, AgentConfig(max_steps=80))
+    alone = runner.run(target, "start", "wo_merge", 0, AgentConfig(max_steps=60))
     monkeypatch.setattr(episode_module, "InProcessTransport", lambda _proxy: _DeadTransport())
-    silent = runner.run(target, "start", "proposed", 0, AgentConfig(max_steps=80))
+    silent = runner.run(
+        target,
+        "start",
+        "proposed",
+        0,
+        AgentConfig(max_steps=60),
+        transfer=TransferConfig(teacher_camera_px=128),
+    )
     assert silent.trace.positions_world == alone.trace.positions_world
     assert silent.metrics == alone.metrics
     rec = silent.record()

@@ -183,6 +183,27 @@ def evaluate_object_maps(
     return list(scores.values())
 
 
+def _similarity(
+    key: tuple[str, str],
+    t_emb: np.ndarray,
+    t_code: np.ndarray,
+    target_id: int,
+    emb: np.ndarray,
+    fm: torch.Tensor,
+    codes: np.ndarray,
+    oid: np.ndarray,
+    matcher: CellMatcher,
+) -> np.ndarray:
+    estimator, similarity = key
+    if similarity == "head":
+        return matcher.scores(t_code, codes)
+    if similarity == "learned":
+        return view_similarity(t_emb, emb) if estimator == "paper" else cell_similarity(t_emb, fm)
+    if estimator == "paper":
+        return oracle_view_similarity(oid, target_id)
+    return oracle_cell_similarity(oid, target_id, fm.shape[-2], fm.shape[-1])
+
+
 def _unit_gap(fm: torch.Tensor) -> np.ndarray:
     """The backbone's ``embed`` of images whose feature maps are ``fm`` (one CNN pass)."""
     return torch.nn.functional.normalize(fm.mean(dim=(2, 3)), dim=1).numpy()
@@ -225,11 +246,13 @@ def evaluate_tour_maps(
     target_ids: list[int] | None = None,
     control: bool = True,
     tour: TourConfig | None = None,
+    control_targets: int | None = None,
 ) -> list[MapScore]:
     """The same figures on one teacher tour of the house (``connav.data.tour``): every target
     the tour sees (≥ 0.3 % of a view's pixels, within 3.2 m) gets the map of all tour views.
     The control re-renders, with the target erased, only the views that show some of it (the
-    others are unchanged by erasing it)."""
+    others are unchanged by erasing it); ``control_targets`` limits it to the first N targets
+    the tour sees."""
     cfg = config or WorldConfig()
     hcfg = map_config or ObjectMapConfig()
     mcfg = cosine_map_config or COSINE_MAP_CONFIG
@@ -261,22 +284,22 @@ def evaluate_tour_maps(
             geoms[key] = [om.view_geometry(d, p, hw) for d, p in zip(depth, poses)]
         return geoms[key]
 
+    seen = 0
     for obj, t_emb, t_code in zip(targets, temb, tcode):
         labels = oracle_view_similarity(near, obj.id) >= 0.003
         if not labels.any():
             continue
+        seen += 1
+        # Only the similarities of the asked-for configurations (the oracle's per-block pass
+        # over 1,000+ id images is not free).
         sims = {
-            ("paper", "learned"): view_similarity(t_emb, emb),
-            ("bearing", "learned"): cell_similarity(t_emb, fm),
-            ("paper", "head"): matcher.scores(t_code, codes),
-            ("bearing", "head"): matcher.scores(t_code, codes),
-            ("paper", "oracle"): oracle_view_similarity(oid, obj.id),
-            ("bearing", "oracle"): oracle_cell_similarity(oid, obj.id, fm.shape[-2], fm.shape[-1]),
+            key: _similarity(key, t_emb, t_code, obj.id, emb, fm, codes, oid, matcher)
+            for key in configs
         }
         erased: dict[tuple[str, str], np.ndarray] = {}
         erased_depth = depth
         shows = np.zeros(0, dtype=np.int64)
-        if control:
+        if control and (control_targets is None or seen <= control_targets):
             shows = np.nonzero((oid == obj.id).any(axis=(1, 2)))[0]
             hidden = [renderer.render(poses[i], cam, hide_object=obj.id) for i in shows]
             erased_depth = depth.copy()
