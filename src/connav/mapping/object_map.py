@@ -65,6 +65,23 @@ class ObjectMapConfig:
 COSINE_MAP_CONFIG = ObjectMapConfig(calibration="zscore", cap=4.0, negative_cap=4.0)
 
 
+def _spread(sims: np.ndarray) -> tuple[float, float]:
+    """Mean and spread of all the map's similarities, for the z-score (spread 1 if none)."""
+    s = np.asarray(sims, dtype=np.float64).ravel()
+    sd = float(s.std()) if len(s) > 1 else 0.0
+    return float(s.mean()), (sd if sd > 1e-9 else 1.0)
+
+
+def evidence(sims: np.ndarray, cfg: ObjectMapConfig, mu: float, sd: float) -> np.ndarray:
+    """Log-odds evidence of similarities under ``cfg.calibration`` (``mu, sd`` are used by the
+    z-score only), clipped to ``[−negative_cap, cap]``."""
+    if cfg.calibration == "logit":
+        z = np.asarray(sims).astype(np.float64) - cfg.logit_offset
+    else:
+        z = (sims - mu) / sd - cfg.offset_sd
+    return np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
+
+
 @dataclass(frozen=True)
 class ViewGeometry:
     """The cells one view covers (linear indices), their distance [m], the feature column
@@ -237,18 +254,11 @@ class ObjectMap:
         size = self.grid.rows * self.grid.cols
         out: np.ndarray = np.zeros(size, dtype=np.float64)
         if self._records:
-            all_sims = np.concatenate([r.sims for r in self._records]).astype(np.float64)
-            mu = float(all_sims.mean())
-            sd = float(all_sims.std()) if len(all_sims) > 1 else 0.0
-            sd = sd if sd > 1e-9 else 1.0
+            mu, sd = _spread(np.concatenate([r.sims for r in self._records]))
             cells = np.concatenate([r.cells for r in self._records])
             ev = []
             for r in self._records:
-                if cfg.calibration == "logit":
-                    z = r.sims.astype(np.float64) - cfg.logit_offset
-                else:
-                    z = (r.sims - mu) / sd - cfg.offset_sd
-                g = np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
+                g = evidence(r.sims, cfg, mu, sd)
                 ev.append(
                     np.where(r.sim_index >= 0, g[np.maximum(r.sim_index, 0)], -cfg.free_evidence)
                 )
@@ -303,13 +313,7 @@ class StackedViews:
         return len(self.block_range)
 
     def _g(self, sims: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        if cfg.calibration == "logit":
-            z = sims.astype(np.float64) - cfg.logit_offset
-        else:
-            mu, sd = float(sims.mean()), float(sims.std())
-            z = (sims - mu) / (sd if sd > 1e-9 else 1.0) - cfg.offset_sd
-        return np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
+        return evidence(sims, self.config, *_spread(sims))
 
     def logodds(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(logodds, covered)`` on the grid for ``(N, h, w)`` similarities."""

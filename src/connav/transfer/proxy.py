@@ -25,6 +25,7 @@ from scipy.special import expit
 
 from connav.data.history import History
 from connav.errors import ConnavError
+from connav.fileio import atomic_write_many
 from connav.geometry import GridSpec
 from connav.mapping.codec import SparseMap, sparsify
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig, StackedViews
@@ -122,8 +123,6 @@ class StudentProxy:
                 return np.load(path).astype(np.float32)
         codes = self.matcher.view_codes(self.history.rgb)
         if path is not None:
-            from connav.fileio import atomic_write_many
-
             path.parent.mkdir(exist_ok=True)
             buf = io.BytesIO()
             np.save(buf, codes.astype(np.float16))
