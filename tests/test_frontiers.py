@@ -165,6 +165,22 @@ def test_visited_radius_excludes_candidate() -> None:
     ]
 
 
+def test_cluster_reaching_out_of_visited_radius_keeps_its_far_part() -> None:
+    # A frontier line y = 0.55 m, x = 0.05 .. 2.95 m (cols 0..29); the robot stood at
+    # (0.50, 0.55). Cols 0..14 (x <= 1.45) are within 1 m; the rest, cols 15..29, have their
+    # centroid at col 22. The whole line's centroid (col 14.5) lies inside the radius: choosing
+    # the representative first would drop the cluster.
+    grid = GridSpec(0.0, 0.0, RES, 60, 60)
+    line = np.stack([np.full(30, 5), np.arange(30)], axis=1).astype(np.int64)
+    reach = np.ones(grid.shape, bool)
+    assert candidate_subgoals([line], reach, grid, [[0.50, 0.55]]).tolist() == [[5, 22]]
+    reach[5, 22] = False  # cols 21 and 23 tie: the first in row-major order
+    assert candidate_subgoals([line], reach, grid, [[0.50, 0.55]]).tolist() == [[5, 21]]
+    # Repeated visited positions change nothing; standing at x = 3.0 removes cols 20..29 (x >= 2.05).
+    got = candidate_subgoals([line], reach, grid, [[0.50, 0.55], [0.50, 0.55], [3.0, 0.55]])
+    assert got.tolist() == [[5, 17]]
+
+
 # ---------------------------------------------------------------------- GridPaths
 def assert_valid_path(path: np.ndarray, trav: np.ndarray, a: tuple[int, int], b: tuple[int, int]):
     assert tuple(path[0]) == a and tuple(path[-1]) == b

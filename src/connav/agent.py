@@ -91,8 +91,10 @@ class Student:
         self.rng = rng
         half = config.map_half_size_m
         res = world.map.resolution_m
-        n = int(round(2 * half / res))
-        self.grid = GridSpec(-half, -half, res, n, n)
+        # An odd count centred on the start: the robot starts at a cell's centre, so the
+        # inflated obstacle map quantises distances to walls as the world's grid does.
+        n = 2 * int(round(half / res)) + 1
+        self.grid = GridSpec(-half - res / 2, -half - res / 2, res, n, n)
         self.occupancy = OccupancyMap(self.grid, world.camera)
         self.object_map = ObjectMap(self.grid, world.camera, config.object_map)
         self.planner = make_planner(_PLANNER_OF[config.method])

@@ -181,11 +181,13 @@ class OccupancyMap:
         keep = t_hi >= t_lo
         t_lo, span, du, dv = t_lo[keep], (t_hi - t_lo)[keep], du[keep], dv[keep]
         if len(t_lo):
-            # One sample count for all rays keeps this a single (rays × samples) broadcast;
-            # the longest ray sets it so that every ray is sampled every <= half a cell.
-            n = max(2, math.ceil(float((np.hypot(du, dv) * span).max()) / 0.5) + 1)
-            t = t_lo[:, None] + np.linspace(0.0, 1.0, n)[None, :] * span[:, None]  # (P, n)
-            miss_mask = self._cell_mask(u0 + t * du[:, None], v0 + t * dv[:, None])
+            # Each ray is sampled every <= half a cell, from its own length: rays to the
+            # nearby floor need far fewer samples than the longest one (flattened, ragged).
+            n = np.maximum(2, np.ceil(np.hypot(du, dv) * span / 0.5).astype(np.int64) + 1)
+            ray = np.repeat(np.arange(len(n)), n)
+            k = np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
+            t = t_lo[ray] + k / (n[ray] - 1) * span[ray]
+            miss_mask = self._cell_mask(u0 + t * du[ray], v0 + t * dv[ray])
         else:
             miss_mask = np.zeros(grid.rows * grid.cols, dtype=bool)
         miss_mask &= ~hit_mask  # a cell both hit and seen through this update counts as a hit

@@ -1,10 +1,14 @@
 """Frontiers of the explored map and the candidate sub-goals the global planner scores.
 
 A *frontier* cell is a free cell with an unknown 4-neighbour. Frontier cells are grouped into
-8-connected clusters; each big enough cluster proposes one sub-goal, its reachable cell nearest
-the cluster's centroid. Following the paper, "any area within a one-meter radius of a previously
-visited location is considered free of the target object and will not be selected as a future
-sub-goal", so candidates that close to a visited position are dropped.
+8-connected clusters; each big enough cluster proposes one sub-goal. Following the paper, "any
+area within a one-meter radius of a previously visited location is considered free of the target
+object and will not be selected as a future sub-goal": a cluster's cells that close to a visited
+position cannot be its sub-goal, and the sub-goal is the remaining reachable cell nearest the
+centroid of the remaining cells. (Choosing the representative first and dropping the whole
+cluster when it falls inside the radius loses big clusters whose centroid lies next to the
+robot — the unseen ring around its own footprint joins them — and ended episodes "explored"
+after the first look-around.)
 
 Grids are row-major ``(row = y, col = x)`` in the robot's map frame.
 """
@@ -14,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from connav.geometry import GridSpec
 
@@ -68,16 +73,23 @@ def candidate_subgoals(
 ) -> IntArray:
     """One representative ``(row, col)`` per cluster, ``(M, 2)`` int64, in cluster order.
 
-    The representative is the cluster's reachable cell nearest (Euclidean, in cells) to the
-    cluster's centroid (ties: the first in row-major order). Clusters without a reachable cell
-    are dropped, and so are representatives whose centre lies within ``visited_radius_m``
-    (inclusive) of any of the ``(N, 2)`` visited positions ``visited_xy`` [m, map frame].
+    A cluster's cells whose centre lies within ``visited_radius_m`` (inclusive) of any of the
+    ``(N, 2)`` visited positions ``visited_xy`` [m, map frame] are out; the representative is
+    the reachable cell among the rest nearest (Euclidean, in cells) to the centroid of the rest
+    (ties: the first in row-major order). Clusters left without a reachable cell are dropped.
     """
     reach = np.asarray(reachable_mask, dtype=bool)
     if reach.shape != grid.shape:
         raise ValueError(f"reachable_mask has shape {reach.shape}, the grid {grid.shape}")
+    visited = np.unique(np.asarray(visited_xy, dtype=np.float64).reshape(-1, 2), axis=0)
+    tree = cKDTree(visited) if len(visited) else None
     reps: list[IntArray] = []
     for cells in clusters:  # a few dozen clusters, each vectorised
+        if tree is not None:
+            d, _ = tree.query(grid.cell_to_world(cells), k=1)
+            cells = cells[d > visited_radius_m]
+        if not len(cells):
+            continue
         ok = reach[cells[:, 0], cells[:, 1]]
         if not ok.any():
             continue
@@ -87,10 +99,4 @@ def candidate_subgoals(
         reps.append(cand[int(np.argmin(d2))])
     if not reps:
         return np.zeros((0, 2), dtype=np.int64)
-    out = np.stack(reps).astype(np.int64)
-    visited = np.asarray(visited_xy, dtype=np.float64).reshape(-1, 2)
-    if len(visited):
-        xy = grid.cell_to_world(out)
-        d = np.linalg.norm(xy[:, None, :] - visited[None, :, :], axis=2).min(axis=1)
-        out = out[d > visited_radius_m]
-    return out
+    return np.stack(reps).astype(np.int64)
