@@ -36,6 +36,16 @@ def test_history_record_and_check(scene_dir: Path, tmp_path: Path) -> None:
                  "--target", absent=(tmp_path / "x",))  # fmt: skip
     assert_error(run("history", "record", "--scene", scene_dir, "--target", 9999,
                      "--out", tmp_path / "y"), "9999", absent=(tmp_path / "y",))  # fmt: skip
+    # The learned localiser trains once, is saved next to the history and is reused.
+    r = run("history", "localizer", out)
+    assert_ok(r)
+    first = json.loads(r.stdout)
+    assert first["places"] >= 1 and first["train_views"] == summary["views"]
+    saved = list((out / ".connav").glob("placenet-*.pt"))
+    assert len(saved) == 1
+    stamp = saved[0].stat().st_mtime_ns
+    assert_ok(r2 := run("history", "localizer", out))
+    assert json.loads(r2.stdout) == first and saved[0].stat().st_mtime_ns == stamp
     (out / "history.csv").write_text("t,x,y,yaw,action,image\n0,0,0,nan,,images/000000.png\n")
     assert_error(run("history", "check", out), "row 2", "finite")
 
@@ -67,3 +77,18 @@ def test_episode_run_proposed(scene_dir: Path, tmp_path: Path) -> None:
     assert_error(run("episode", "run", "--scene", scene_dir, "--target", 0, "--scenario", "start",
                      "--method", "proposed", "--pe", 2, "--out", tmp_path / "z"),
                  "P^E", absent=(tmp_path / "z",))  # fmt: skip
+    assert_error(run("episode", "run", "--scene", scene_dir, "--target", 0, "--scenario", "start",
+                     "--method", "proposed", "--localizer", "gps", "--out", tmp_path / "g"),
+                 "unknown localizer", absent=(tmp_path / "g",))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_episode_run_learned_localizer(scene_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ep"
+    r = run("episode", "run", "--scene", scene_dir, "--target", 0, "--scenario", "start_goal",
+            "--method", "proposed", "--localizer", "learned", "--out", out)  # fmt: skip
+    assert_ok(r)
+    rec = json.loads((out / "metrics.json").read_text())
+    assert rec["localizer"] == "learned" and rec["p_e"] is None and rec["localizations"] >= 1
+    assert_error(run("localizer-eval", "--scene", scene_dir, "--setting", "best"),
+                 "unknown --setting")  # fmt: skip

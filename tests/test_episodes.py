@@ -303,3 +303,28 @@ def test_non_target_and_unknown_objects_are_refused(tiny) -> None:  # type: igno
         make_episode(tiny.scene, tiny.nav, tiny.renderer, 1, "start", 0, tiny.config)
     with pytest.raises(ConnavError, match="unknown object id 99"):
         make_episode(tiny.scene, tiny.nav, tiny.renderer, 99, "start_goal", 0, tiny.config)
+
+
+def test_lattice_counts_the_robots_own_moves() -> None:
+    """A 4 m × 1 m free strip (cells 0.1 m, radius 0: every free cell is traversable). From
+    (0.55, 0.55) the 0.25 m moves reach x = 0.55 + 0.25 k; a goal cell at x ∈ [2.5, 2.6] holds
+    node k = 8 (x = 2.55): 8 moves, 2.0 m."""
+    from connav.data.episodes import lattice_distance_m, lattice_steps
+
+    grid = GridSpec(0.0, 0.0, 0.1, 10, 40)
+    free = np.ones(grid.shape, dtype=bool)
+    nav = NavGrid.from_masks(grid, free, ~free, 0.0)
+    xy, hops = lattice_steps(nav, np.array([0.55, 0.55]), 0.25)
+    at = {(round(x, 2), round(y, 2)): h for (x, y), h in zip(xy, hops)}
+    assert at[(0.55, 0.55)] == 0 and at[(2.55, 0.55)] == 8 and at[(1.05, 0.05)] == 4
+    goal = np.zeros(grid.shape, dtype=bool)
+    goal[5, 25] = True
+    assert lattice_distance_m(nav, np.array([0.55, 0.55]), goal, 0.25) == pytest.approx(2.0)
+    # A wall across x ∈ [1.5, 1.6] with a one-cell gap at y ∈ [0.2, 0.3] (row 2): the 0.1 m
+    # geodesic passes through it, but the nodes sit at y = 0.05, 0.30, 0.55, … and y = 0.30
+    # is in row 3, so no move crosses the wall.
+    free[:, 15] = False
+    free[2, 15] = True
+    nav = NavGrid.from_masks(grid, free, ~free, 0.0)
+    assert np.isfinite(nav.distance_field(np.array([[0.55, 0.55]]))[5, 25])
+    assert lattice_distance_m(nav, np.array([0.55, 0.55]), goal, 0.25) == math.inf

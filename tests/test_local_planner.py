@@ -236,8 +236,27 @@ def test_robot_on_an_inflated_cell_may_leave_it() -> None:
 
 
 def test_segment_through_a_thin_obstacle_is_not_clear() -> None:
-    """The landing cell is free but the segment to it crosses a lost cell in between."""
+    """The landing cell is free but the segment to it crosses a lost cell in between: the
+    straight move is refused and the move lattice steps aside (left or right: equally few
+    moves) to pass the lost cell."""
     now = OPEN.copy()
     now[20, 11] = False  # x ∈ [1.1, 1.2]: crossed on the way from 1.02 to 1.27
+    pose = SE2(1.02, 2.02, 0.0)
+    step = planner(OPEN, (20, 30)).next_step(pose, now)
+    assert step.done is None
+    assert step.actions in {("turn_left",) * 2 + ("forward",), ("turn_right",) * 2 + ("forward",)}
+    assert cell(*landing(pose, step).xy) in {(22, 10), (17, 10)}
+
+
+def test_no_progress_move_detours_on_the_move_lattice() -> None:
+    """Planned on an open map, the sub-goal due east; the current map has a wall at x ∈ [1.1,
+    1.4] with a gap only at y < 0.4. Every move that shortens the planned path is blocked, and
+    the way round starts by moving away from the goal: seven moves south (y = 0.27, row 2, in
+    the gap), east through it, back north. The first move is "right" (south, heading east)."""
+    now = OPEN.copy()
+    now[4:, 11:14] = False
     step = planner(OPEN, (20, 30)).next_step(SE2(1.02, 2.02, 0.0), now)
-    assert step == Step((), "frontier")
+    assert step == Step(("turn_right", "turn_right", "forward"), None)
+    # With the gap closed too, no sequence of moves gets there: control goes back.
+    now[:, 11:14] = False
+    assert planner(OPEN, (20, 30)).next_step(SE2(1.02, 2.02, 0.0), now).done == "frontier"

@@ -85,3 +85,27 @@ def test_a_view_next_to_a_teacher_view_is_not_novel_across_a_cell_border() -> No
     assert k is not None and places.keys[k].tolist() == [10, 2, 2]
     assert places.place_of(SE2(9.6, 2.0, math.pi / 2)) is None  # 0.6 m: beyond half a cell
     assert places.place_of(SE2(9.95, 2.0, math.pi / 2 + 0.5)) is None  # 29° off: beyond half a bin
+
+
+def test_anchor_view_gives_a_right_answer_the_true_pose() -> None:
+    traj = _trajectory()
+    places = PlaceClasses(traj)
+    truth = SE2(*traj[7]) @ SE2(0.1, -0.05, 0.2)  # near a teacher view, off its class pose
+    k = places.place_of(truth)
+    assert k is not None
+    view = SyntheticLocalizer(places, 0.0, lambda _img: truth, np.random.default_rng(0))
+    res = view.localize()
+    assert res.hypotheses[0].pose == truth
+    assert [h.pose for h in res.hypotheses[1:]] == [
+        SE2(*places.poses[j]) for j in places.neighbours(k)[1:5]
+    ]
+    cls = SyntheticLocalizer(
+        places, 0.0, lambda _img: truth, np.random.default_rng(0), anchor="class"
+    )
+    assert cls.localize().hypotheses[0].pose == SE2(*places.poses[k])
+    # A wrong answer (P^E = 1) is a class pose, never the truth.
+    wrong = SyntheticLocalizer(places, 1.0, lambda _img: truth, np.random.default_rng(0))
+    top = wrong.localize().hypotheses[0].pose
+    assert top != truth and places.class_of(top) != k
+    with pytest.raises(ConnavError, match="unknown anchor"):
+        SyntheticLocalizer(places, 0.0, lambda _img: truth, np.random.default_rng(0), anchor="x")

@@ -99,6 +99,9 @@ class Student:
         self.object_map = ObjectMap(self.grid, world.camera, config.object_map)
         self.planner = make_planner(_PLANNER_OF[config.method])
         self.visited = np.zeros(self.grid.shape, dtype=bool)
+        # Cells the robot's centre has passed through: its body fitted there, whatever the
+        # inflated map says later (an obstacle seen 0.2 m away blocks the robot's own cell).
+        self.trail = np.zeros(self.grid.shape, dtype=bool)
         self._visited_disk = self._disk(config.visited_radius_m)
         self._body_disk = self._disk(world.robot.radius_m)
         self.trace = EpisodeTrace()
@@ -110,6 +113,8 @@ class Student:
         self.teacher = teacher if config.method == "proposed" else None
         self.teacher_map: SparseMap | None = None
         self.teacher_aligned: list[np.ndarray] = []
+        # The top hypothesis' aligned map at the first alignment (kept for the figures).
+        self.first_top_aligned: np.ndarray | None = None
         self._views: list[Observation] = []
 
     def _disk(self, radius_m: float) -> np.ndarray:
@@ -132,6 +137,12 @@ class Student:
         self._stamp(body, self._body_disk, obs.pose.xy)
         self.occupancy.logodds[body] = np.minimum(self.occupancy.logodds[body], -1.0)
         self._stamp(self.visited, self._visited_disk, obs.pose.xy)
+        prev = np.array(self.trace.poses_own[-1][:2]) if self.trace.poses_own else obs.pose.xy
+        n = max(2, int(math.ceil(np.hypot(*(obs.pose.xy - prev)) / (self.grid.resolution_m / 4))))
+        seg = prev + np.linspace(0.0, 1.0, n)[:, None] * (obs.pose.xy - prev)
+        rc = self.grid.world_to_cell(seg)
+        rc = rc[self.grid.in_bounds(rc)]
+        self.trail[rc[:, 0], rc[:, 1]] = True
         if self.teacher is not None:
             # The latest views, for localisation queries (proposed only).
             self._views = [*self._views[-15:], obs]
@@ -199,6 +210,8 @@ class Student:
                 )
                 for x, y, yaw, _score in reply.hypotheses
             ]
+            if self.first_top_aligned is None and self.teacher_aligned:
+                self.first_top_aligned = self.teacher_aligned[0]
             return
 
     def _note_errors(self) -> None:
@@ -207,7 +220,8 @@ class Student:
             self.teacher.errors.clear()
 
     def traversable(self) -> np.ndarray:
-        return self.occupancy.traversable(self.world.robot.radius_m) & self.occupancy.free
+        occ = self.occupancy
+        return (occ.traversable(self.world.robot.radius_m) & occ.free) | self.trail
 
     def planner_input(self, pose_xy: np.ndarray) -> PlannerInput:
         rc = self.grid.world_to_cell(pose_xy[None])[0]

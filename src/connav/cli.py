@@ -380,6 +380,47 @@ def history_check(folder: Annotated[Path, typer.Argument(help="History folder.")
     )
 
 
+@history_app.command("localizer")
+def history_localizer(
+    folder: Annotated[Path, typer.Argument(help="History folder.")],
+) -> None:
+    """Train the learned localiser on a history (saved in FOLDER/.connav/, reused after)."""
+    from connav.data.history import load_history
+    from connav.transfer.localizers import learned_localizer
+
+    try:
+        loc = learned_localizer(load_history(folder))
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"places": len(loc.places), **loc.classifier.meta}))
+
+
+@app.command("localizer-eval")
+def localizer_eval(
+    scene: Annotated[Path, typer.Option(help="Scene folder.")],
+    seed: Annotated[int, typer.Option(help="Tour seed.")] = 0,
+    setting: Annotated[
+        str, typer.Option(help="paper | fast (the classifier's training).")
+    ] = "fast",
+    min_inliers: Annotated[int, typer.Option(help="ORB/RANSAC inliers to accept a place.")] = 0,
+) -> None:
+    """Accuracy, rejection rate and effective P^E of the learned localiser on a house."""
+    from connav.eval.localizer_eval import evaluate_localizer
+    from connav.perception.placenet import PLACENET_SETTINGS, OrbConfig
+    from connav.world.scene import Scene
+
+    try:
+        if setting not in PLACENET_SETTINGS:
+            raise ConnavError(
+                f"unknown --setting {setting!r} (known: {', '.join(PLACENET_SETTINGS)})"
+            )
+        orb = OrbConfig(min_inliers=min_inliers) if min_inliers > 0 else None
+        res = evaluate_localizer(Scene.load(scene), seed, PLACENET_SETTINGS[setting], orb)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps(res.as_dict()))
+
+
 @episode_app.command("run")
 def episode_run(
     scene: Annotated[Path, typer.Option(help="Scene folder.")],
@@ -446,10 +487,16 @@ def episode_batch(
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
     workers: Annotated[int, typer.Option(help="Processes (default: all cores).")] = 0,
     pe: Annotated[str, typer.Option(help="proposed: comma-separated P^E values.")] = "0",
+    localizer: Annotated[
+        str, typer.Option(help="proposed: synthetic (one run per --pe) or learned.")
+    ] = "synthetic",
+    anchor: Annotated[
+        str, typer.Option(help="synthetic: a right answer's pose, view (true) or class.")
+    ] = "view",
 ) -> None:
     """Run every (target, scenario, method) episode of a scene; print the summary."""
     from connav.eval.batch import run_batch, summarise
-    from connav.eval.episode import METHODS
+    from connav.eval.episode import METHODS, TransferConfig
     from connav.world.scene import Scene
 
     try:
@@ -479,7 +526,8 @@ def episode_batch(
         for v in pes:
             if not 0.0 <= v <= 1.0:
                 raise ConnavError(f"--pe values must be in [0, 1], got {v}")
-        rows = run_batch(scene, ids, sc, me, seed, out, workers or None, pes)
+        TransferConfig(localizer=localizer, anchor=anchor)  # refuses bad ones before any episode
+        rows = run_batch(scene, ids, sc, me, seed, out, workers or None, pes, localizer, anchor)
     except (ConnavError, OSError) as exc:
         _fail(exc)
     for row in summarise(rows):

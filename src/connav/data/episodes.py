@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
 
 from connav.config import WorldConfig
 from connav.errors import ConnavError
@@ -180,6 +182,64 @@ def _teacher_start(
     raise ConnavError(f"target {target_id}: no teacher start sees it")
 
 
+def lattice_steps(
+    nav: NavGrid, start_xy: np.ndarray, step_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the robot's own moves take it: the lattice ``start + step_m · (i, j)`` (its four
+    moves along the world axes, as its yaw stays on the 90° grid), with an edge between two
+    neighbouring nodes when the segment between them is clear, as the simulator checks a move.
+
+    Returns ``(xy, hops)``: ``(K, 2)`` node positions [m] and the fewest moves from the start
+    to each (``-1`` when no sequence of moves reaches it). A 4-connected geodesic on the 0.1 m
+    grid can pass where these 0.25 m moves cannot (a start in a pocket narrower than a move).
+    """
+    lo = np.array([nav.grid.origin_x_m, nav.grid.origin_y_m])
+    hi = lo + np.array([nav.grid.cols, nav.grid.rows]) * nav.grid.resolution_m
+    s = np.asarray(start_xy, dtype=np.float64)
+    i0 = np.floor((lo - s) / step_m).astype(int)
+    i1 = np.ceil((hi - s) / step_m).astype(int)
+    ii, jj = np.meshgrid(np.arange(i0[0], i1[0] + 1), np.arange(i0[1], i1[1] + 1), indexing="ij")
+    xy = s + step_m * np.stack([ii.ravel(), jj.ravel()], axis=1)
+    nx, ny = ii.shape
+    ok = nav.is_traversable(xy).reshape(nx, ny)
+    # A move is clear when points every <= 2 cm along it are traversable (the simulator's test).
+    t = np.linspace(0.0, 1.0, max(2, int(math.ceil(step_m / 0.02)) + 1))[1:-1]
+    grid_xy = xy.reshape(nx, ny, 2)
+    edges: list[tuple[np.ndarray, np.ndarray]] = []
+    for axis in (0, 1):
+        a = grid_xy[:-1, :] if axis == 0 else grid_xy[:, :-1]
+        d = np.zeros(2)
+        d[axis] = step_m
+        mids = a[..., None, :] + t[:, None] * d  # (..., T, 2)
+        clear = nav.is_traversable(mids.reshape(-1, 2)).reshape(*a.shape[:2], len(t)).all(-1)
+        both = (ok[:-1, :] & ok[1:, :]) if axis == 0 else (ok[:, :-1] & ok[:, 1:])
+        idx = np.arange(nx * ny).reshape(nx, ny)
+        src = idx[:-1, :] if axis == 0 else idx[:, :-1]
+        dst = idx[1:, :] if axis == 0 else idx[:, 1:]
+        m = clear & both
+        edges.append((src[m], dst[m]))
+    src = np.concatenate([e[0] for e in edges])
+    dst = np.concatenate([e[1] for e in edges])
+    graph = csr_matrix((np.ones(len(src)), (src, dst)), shape=(nx * ny, nx * ny))
+    start = int(np.flatnonzero((ii.ravel() == 0) & (jj.ravel() == 0))[0])
+    hops = shortest_path(graph, directed=False, unweighted=True, indices=start)
+    return xy, np.where(np.isfinite(hops), hops, -1).astype(np.int64)
+
+
+def lattice_distance_m(
+    nav: NavGrid, start_xy: np.ndarray, goal_mask: np.ndarray, step_m: float
+) -> float:
+    """The shortest path [m] of the robot's own moves from ``start_xy`` to a node in a cell of
+    ``goal_mask``; ``inf`` when its moves cannot get there."""
+    xy, hops = lattice_steps(nav, start_xy, step_m)
+    cells = nav.grid.world_to_cell(xy)
+    inside = nav.grid.in_bounds(cells)
+    at_goal = np.zeros(len(xy), dtype=bool)
+    at_goal[inside] = goal_mask[cells[inside, 0], cells[inside, 1]]
+    reach = hops[at_goal & (hops >= 0)]
+    return float(reach.min() * step_m) if len(reach) else math.inf
+
+
 def make_episode(
     scene: Scene,
     nav: NavGrid,
@@ -210,8 +270,16 @@ def make_episode(
     cand = np.argwhere(ring)
     if len(cand) == 0:
         raise ConnavError(f"target {target_id}: no free start 3.2 m from it reaches it")
-    cell = cand[int(rng.integers(len(cand)))]
-    sxy = nav.grid.cell_to_world(cell[None])[0]
+    # The student's own 0.25 m moves must be able to reach the goal region (a start in a pocket
+    # narrower than a move passes the 0.1 m geodesic test): draw again until they can. A start
+    # that passes on the first draw is the one earlier versions drew.
+    for _attempt in range(50):
+        cell = cand[int(rng.integers(len(cand)))]
+        sxy = nav.grid.cell_to_world(cell[None])[0]
+        if math.isfinite(lattice_distance_m(nav, sxy, goal_mask, cfg.robot.step_m)):
+            break
+    else:
+        raise ConnavError(f"target {target_id}: the robot's moves reach it from no start drawn")
     student = SE2(float(sxy[0]), float(sxy[1]), float(rng.integers(4)) * math.pi / 2)
     t_start = _teacher_start(nav, renderer, centre, target_id, rng, cfg)
     if scenario == "start_goal":

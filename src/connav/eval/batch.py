@@ -29,19 +29,31 @@ def _init(scene_dir: str) -> None:
     _RUNNER = EpisodeRunner(Scene.load(scene_dir))
 
 
-Task = tuple[int, str, str, int, float | None]
+# (target, scenario, method, seed, P^E, localizer, anchor); the last three are None but for
+# proposed (P^E and anchor: with the synthetic localiser only).
+Task = tuple[int, str, str, int, float | None, str | None, str | None]
 
 
 def _one(task: Task) -> dict[str, Any]:
     from connav.eval.episode import TransferConfig
 
-    target, scenario, method, seed, p_e = task
-    transfer = TransferConfig(p_error=p_e) if p_e is not None else None
+    target, scenario, method, seed, p_e, localizer, anchor = task
+    transfer = None
+    if localizer is not None:
+        transfer = TransferConfig(localizer=localizer, p_error=p_e or 0.0, anchor=anchor or "view")
     return _RUNNER.run(target, scenario, method, seed, transfer=transfer).record()
 
 
 def _key(r: dict[str, Any]) -> Task:
-    return (r["target_id"], r["scenario"], r["method"], r["seed"], r.get("p_e"))
+    return (
+        r["target_id"],
+        r["scenario"],
+        r["method"],
+        r["seed"],
+        r.get("p_e"),
+        r.get("localizer"),
+        r.get("anchor"),
+    )
 
 
 def run_batch(
@@ -53,16 +65,23 @@ def run_batch(
     out: Path,
     workers: int | None = None,
     p_errors: list[float] | None = None,
+    localizer: str = "synthetic",
+    anchor: str = "view",
 ) -> list[dict[str, Any]]:
-    """Every (target, scenario, method) episode, and for ``proposed`` one per P^E of
-    ``p_errors`` (default ``[0.0]``)."""
-    pes: list[float] = p_errors if p_errors is not None else [0.0]
+    """Every (target, scenario, method) episode; ``proposed`` with the ``synthetic``
+    localiser runs once per P^E of ``p_errors`` (default ``[0.0]``), with ``learned`` once."""
+    pes: list[float | None] = list(p_errors) if p_errors is not None else [0.0]
+    variants: list[tuple[float | None, str | None, str | None]] = (
+        [(pe, "synthetic", anchor) for pe in pes]
+        if localizer == "synthetic"
+        else [(None, localizer, None)]
+    )
     tasks: list[Task] = [
-        (t, s, m, seed, pe)
+        (t, s, m, seed, pe, loc, anc)
         for t in target_ids
         for s in scenarios
         for m in methods
-        for pe in (pes if m == "proposed" else [None])
+        for pe, loc, anc in (variants if m == "proposed" else [(None, None, None)])
     ]
     n = workers or os.cpu_count() or 1
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -104,17 +123,19 @@ def run_batch(
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Success rate, mean SPL and bytes per (scenario, method, P^E)."""
-    groups: dict[tuple[str, str, float], list[dict[str, Any]]] = {}
+    """Success rate, mean SPL and bytes per (scenario, method, localizer, P^E)."""
+    groups: dict[tuple[str, str, str, float], list[dict[str, Any]]] = {}
     for r in rows:
         pe = r.get("p_e")
-        groups.setdefault((r["scenario"], r["method"], -1.0 if pe is None else pe), []).append(r)
+        key = (r["scenario"], r["method"], r.get("localizer") or "", -1.0 if pe is None else pe)
+        groups.setdefault(key, []).append(r)
     out = []
-    for (scenario, method, pe), rs in sorted(groups.items()):
+    for (scenario, method, loc, pe), rs in sorted(groups.items()):
         out.append(
             {
                 "scenario": scenario,
                 "method": method,
+                "localizer": loc or None,
                 "p_e": None if pe < 0 else pe,
                 "episodes": len(rs),
                 "success": sum(r["success"] for r in rs) / len(rs),

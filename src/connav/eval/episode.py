@@ -22,7 +22,13 @@ from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import CellMatcher
-from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+from connav.transfer.localizers import (
+    ANCHORS,
+    LearnedLocalizer,
+    PlaceClasses,
+    SyntheticLocalizer,
+    learned_localizer,
+)
 from connav.transfer.proxy import StudentProxy
 from connav.transfer.transport import InProcessTransport, TeacherClient
 from connav.world.scene import Scene
@@ -30,7 +36,7 @@ from connav.world.sim import IndoorSim
 from connav.world.targets import target_images
 
 METHODS = ("wo_merge", "frontier", "proposed")
-LOCALIZERS = ("synthetic",)
+LOCALIZERS = ("synthetic", "learned")
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,7 @@ class TransferConfig:
 
     localizer: str = "synthetic"
     p_error: float = 0.0
+    anchor: str = "view"  # synthetic: the pose of a right answer (see transfer.localizers)
     teacher_camera_px: int = 224
     top_k: int = 256
 
@@ -49,6 +56,8 @@ class TransferConfig:
             raise ConnavError(
                 f"unknown localizer {self.localizer!r} (known: {', '.join(LOCALIZERS)})"
             )
+        if self.anchor not in ANCHORS:
+            raise ConnavError(f"unknown anchor {self.anchor!r} (known: {', '.join(ANCHORS)})")
         if not (0.0 <= self.p_error <= 1.0):
             raise ConnavError(f"p_error (P^E) must be in [0, 1], got {self.p_error}")
 
@@ -62,6 +71,8 @@ class EpisodeOutcome:
     student: Student
     wall_s: float
     p_error: float | None = None
+    localizer: str | None = None
+    anchor: str | None = None
     bytes_up: int = 0
     bytes_down: int = 0
     # Ground truth, for the figures only: the distance [m] from the best cell of the teacher's
@@ -69,6 +80,9 @@ class EpisodeOutcome:
     # to the target; None when there was no map or no alignment.
     teacher_map_error_m: float | None = None
     merged_map_error_m: float | None = None
+    # The same for the top hypothesis alone at the first alignment (the max over five
+    # hypotheses ties between their equal peaks, so its best cell is any one of them).
+    first_top_error_m: float | None = None
 
     def record(self) -> dict[str, Any]:
         return {
@@ -79,6 +93,8 @@ class EpisodeOutcome:
             **self.metrics.as_dict(),
             "end_reason": self.trace.end_reason,
             "wall_s": round(self.wall_s, 3),
+            "localizer": self.localizer,
+            "anchor": self.anchor,
             "p_e": self.p_error,
             "bytes_up": self.bytes_up,
             "bytes_down": self.bytes_down,
@@ -87,6 +103,7 @@ class EpisodeOutcome:
             "transfer_failed": bool(self.trace.transfer_errors),
             "teacher_map_error_m": _round(self.teacher_map_error_m),
             "merged_map_error_m": _round(self.merged_map_error_m),
+            "first_top_error_m": _round(self.first_top_error_m),
         }
 
 
@@ -162,12 +179,18 @@ class EpisodeRunner:
                 world = None if image is None else self.sim.true_pose_of_view(image)
                 return None if world is None else teacher_start_inv @ world
 
-            proxy.localizer = SyntheticLocalizer(
-                PlaceClasses(proxy.history.poses),
-                tcfg.p_error,
-                truth,
-                np.random.default_rng([seed, target_id, 11]),
-            )
+            if tcfg.localizer == "learned":
+                # Trained on the teacher's history once per proxy (the teacher's side).
+                if not isinstance(proxy.localizer, LearnedLocalizer):
+                    proxy.localizer = learned_localizer(proxy.history)
+            else:
+                proxy.localizer = SyntheticLocalizer(
+                    PlaceClasses(proxy.history.poses),
+                    tcfg.p_error,
+                    truth,
+                    np.random.default_rng([seed, target_id, 11]),
+                    anchor=tcfg.anchor,
+                )
             client = TeacherClient(InProcessTransport(proxy))
             # The teacher's side (recording, structuring its history) is done before the
             # student sets out and shared by every episode on it: not the episode's time.
@@ -186,7 +209,7 @@ class EpisodeRunner:
         )
         wall = time.perf_counter() - t0
         centre = self.scene.object(target_id).centre[:2]
-        t_err = m_err = None
+        t_err = m_err = f_err = None
         if student.teacher_map is not None and len(student.teacher_map.indices):
             best = _best_xy(student.teacher_map.dense(), student.teacher_map.grid)
             t_err = float(np.hypot(*(SE2(*episode.teacher_path[0]).apply(best) - centre)))
@@ -195,6 +218,10 @@ class EpisodeRunner:
             if merged.max() > 0:
                 best = _best_xy(merged, student.grid)
                 m_err = float(np.hypot(*(episode.student_start.apply(best) - centre)))
+        top0 = student.first_top_aligned
+        if top0 is not None and top0.max() > 0:
+            best = _best_xy(top0, student.grid)
+            f_err = float(np.hypot(*(episode.student_start.apply(best) - centre)))
         return EpisodeOutcome(
             episode,
             method,
@@ -202,11 +229,14 @@ class EpisodeRunner:
             trace,
             student,
             wall,
-            tcfg.p_error if method == "proposed" else None,
+            tcfg.p_error if method == "proposed" and tcfg.localizer == "synthetic" else None,
+            tcfg.localizer if method == "proposed" else None,
+            tcfg.anchor if method == "proposed" and tcfg.localizer == "synthetic" else None,
             client.bytes_up if client else 0,
             client.bytes_down if client else 0,
             t_err,
             m_err,
+            f_err,
         )
 
 

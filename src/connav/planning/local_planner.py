@@ -6,6 +6,12 @@ The path is the 4-connected shortest path on the map (the distance field from th
 provided the straight segment to it stays on traversable cells of the current map. The robot
 turns in place first so that it moves forward, looking where it goes.
 
+When no single move makes clear progress on that field — the 0.1 m path squeezes through
+where 0.25 m moves cannot follow it, or the robot must first step back — the planner searches
+the robot's own move lattice (``pose + step_m · (i, j)`` along its heading's axes, an edge
+where the straight move is clear on the current map) for the fewest moves to a node within
+``reach_m`` of the sub-goal, and takes the first of them.
+
 Control returns to the global planner when the sub-goal is reached, when no move makes progress
 (an unexpected obstacle: replan), or when the next move would leave known free space (the edge
 of unexplored space), as the paper says.
@@ -17,6 +23,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
 
 from connav.geometry import SE2, GridSpec, wrap_angle
 from connav.planning.paths import GridPaths
@@ -92,7 +100,10 @@ class LocalPlanner:
             if best is None or value < best[0]:
                 best = (value, name)
         if best is None:
-            return Step((), "frontier" if unclear_progress else "blocked")
+            detour = self._lattice_move(pose, goal_xy, traversable)
+            if detour is None:
+                return Step((), "frontier" if unclear_progress else "blocked")
+            best = (0.0, detour)
         name = best[1]
         # Turn in place to face the move, then go forward.
         want = {"forward": 0.0, "left": math.pi / 2, "backward": math.pi, "right": -math.pi / 2}[
@@ -101,3 +112,71 @@ class LocalPlanner:
         turns = int(round(float(wrap_angle(want)) / self.turn_rad))
         action = "turn_left" if turns > 0 else "turn_right"
         return Step((*tuple([action] * abs(turns)), "forward"))
+
+    def _lattice_move(self, pose: SE2, goal_xy: np.ndarray, traversable: np.ndarray) -> str | None:
+        """The first of the fewest clear moves from ``pose`` to within ``reach_m`` of the
+        goal on the move lattice, or None when no sequence of moves gets there."""
+        g = self.grid
+        rows, cols = np.nonzero(traversable)
+        if len(rows) == 0:
+            return None
+        lo = np.minimum(g.cell_to_world(np.array([[rows.min(), cols.min()]]))[0], pose.xy)
+        hi = np.maximum(g.cell_to_world(np.array([[rows.max(), cols.max()]]))[0], pose.xy)
+        # The lattice axes: the robot's heading and its left.
+        c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
+        u, v = np.array([c, s]), np.array([-s, c])
+        corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
+        rel = corners - pose.xy
+        a = rel @ u / self.step_m
+        b = rel @ v / self.step_m
+        ia = np.arange(math.floor(a.min()) - 1, math.ceil(a.max()) + 2)
+        ib = np.arange(math.floor(b.min()) - 1, math.ceil(b.max()) + 2)
+        na, nb = len(ia), len(ib)
+        grid_a, grid_b = np.meshgrid(ia, ib, indexing="ij")
+        xy = pose.xy + self.step_m * (grid_a[..., None] * u + grid_b[..., None] * v)  # (na, nb, 2)
+        own = g.world_to_cell(pose.xy[None])[0]
+
+        def free(points: np.ndarray) -> np.ndarray:
+            cells = g.world_to_cell(points.reshape(-1, 2))
+            ok = g.in_bounds(cells)
+            out = np.zeros(len(cells), dtype=bool)
+            out[ok] = traversable[cells[ok, 0], cells[ok, 1]]
+            out |= np.all(cells == own, axis=1)  # the robot may leave its own cell
+            return out.reshape(points.shape[:-1])
+
+        node_ok = free(xy)
+        k = max(2, int(math.ceil(self.step_m / (g.resolution_m / 2))) + 1)
+        t = np.linspace(0.0, 1.0, k)[1:-1]
+        idx = np.arange(na * nb).reshape(na, nb)
+        src_parts, dst_parts = [], []
+        for axis, d in ((0, u), (1, v)):
+            start = xy[:-1, :] if axis == 0 else xy[:, :-1]
+            mids = start[..., None, :] + (t[:, None] * self.step_m) * d
+            clear = free(mids).all(axis=-1)
+            ends = (
+                (node_ok[:-1, :] & node_ok[1:, :])
+                if axis == 0
+                else (node_ok[:, :-1] & node_ok[:, 1:])
+            )
+            keep = clear & ends
+            src = idx[:-1, :] if axis == 0 else idx[:, :-1]
+            dst = idx[1:, :] if axis == 0 else idx[:, 1:]
+            src_parts.append(src[keep])
+            dst_parts.append(dst[keep])
+        src_all = np.concatenate(src_parts)
+        dst_all = np.concatenate(dst_parts)
+        graph = csr_matrix((np.ones(len(src_all)), (src_all, dst_all)), shape=(na * nb, na * nb))
+        here = int(idx[int(np.flatnonzero(ia == 0)[0]), int(np.flatnonzero(ib == 0)[0])])
+        hops, pred = shortest_path(
+            graph, directed=False, unweighted=True, indices=here, return_predecessors=True
+        )
+        near = np.hypot(*(xy.reshape(-1, 2) - goal_xy).T) <= self.reach_m
+        cand = np.flatnonzero(near & np.isfinite(hops))
+        if len(cand) == 0:
+            return None
+        node = int(cand[np.argmin(hops[cand])])
+        while pred[node] != here:
+            node = int(pred[node])
+        da = int(grid_a.ravel()[node])
+        db = int(grid_b.ravel()[node])
+        return {(1, 0): "forward", (-1, 0): "backward", (0, 1): "left", (0, -1): "right"}[(da, db)]

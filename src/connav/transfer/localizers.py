@@ -12,18 +12,42 @@ random *other* known class (so the measured top-1 failure rate is P^E). A view w
 the teacher never visited is ``novel``. The other N − 1 hypotheses are the known classes
 nearest to the top-1 class (position, then heading): the confusions a place classifier makes
 are mostly with neighbouring places. Scores are ``1/rank``, normalised to sum to 1.
+
+Each hypothesis is an *anchor*, the pose of the view in the teacher frame that the student
+aligns the teacher's map with. ``anchor="class"`` gives every hypothesis its class's pose
+(the paper's place classes: up to ~0.5 m and 22.5° from the view, ~1.2 m at 3 m range);
+``anchor="view"`` (default) gives a right top-1 answer the view's true pose, as a place
+classifier followed by a relative-pose step (PnP on the matched teacher view) would; a wrong
+answer and the other hypotheses keep their class poses.
+
+:class:`LearnedLocalizer` is the paper's real one: the place classifier of
+``connav.perception.placenet`` trained on the teacher's views and their classes, with the ORB
++ RANSAC check for ``novel``; it reads no ground truth.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from connav.data.history import History
 from connav.errors import ConnavError
 from connav.geometry import SE2
+from connav.perception.placenet import (
+    FROZEN_FAST,
+    OrbConfig,
+    OrbVerifier,
+    PlaceNet,
+    PlaceNetConfig,
+    load_placenet,
+    train_placenet,
+)
+
+ANCHORS = ("view", "class")
 
 
 @dataclass(frozen=True)
@@ -119,9 +143,13 @@ class SyntheticLocalizer:
         true_view_in_teacher: Callable[[np.ndarray | None], SE2 | None],
         rng: np.random.Generator,
         top_n: int = 5,
+        anchor: str = "view",
     ) -> None:
         if not 0.0 <= p_error <= 1.0 or not math.isfinite(p_error):
             raise ConnavError(f"P^E must be in [0, 1], got {p_error}")
+        if anchor not in ANCHORS:
+            raise ConnavError(f"unknown anchor {anchor!r} (known: {', '.join(ANCHORS)})")
+        self.anchor = anchor
         self.places = places
         self.p_error = p_error
         self.true_view_in_teacher = true_view_in_teacher
@@ -143,9 +171,84 @@ class SyntheticLocalizer:
         order = self.places.neighbours(top)[: self.top_n]
         w = 1.0 / np.arange(1, len(order) + 1)
         w /= w.sum()
-        return LocalizeResult(
-            tuple(
-                Hypothesis(SE2(*self.places.poses[k]), float(s))
-                for k, s in zip(order.tolist(), w.tolist())
+        poses = [SE2(*self.places.poses[k]) for k in order.tolist()]
+        if self.anchor == "view" and top == truth and pose is not None:
+            poses[0] = pose
+        return LocalizeResult(tuple(Hypothesis(p, float(s)) for p, s in zip(poses, w.tolist())))
+
+
+class LearnedLocalizer:
+    """The paper's learned localiser: the place classifier's top-N classes, scored by its
+    softmax, or ``novel`` when the ORB/RANSAC check rejects the top class."""
+
+    def __init__(
+        self,
+        places: PlaceClasses,
+        classifier: PlaceNet,
+        verifier: OrbVerifier | None,
+        top_n: int = 5,
+    ) -> None:
+        if classifier.n_classes != len(places):
+            raise ConnavError(
+                f"the classifier knows {classifier.n_classes} places, the history has {len(places)}"
             )
+        self.places = places
+        self.classifier = classifier
+        self.verifier = verifier
+        self.top_n = top_n
+
+    def localize(self, image: np.ndarray | None = None) -> LocalizeResult:
+        if image is None:
+            raise ConnavError("the learned localiser needs the query image")
+        p = self.classifier.probabilities(image)[0]
+        order = np.argsort(-p, kind="stable")[: self.top_n]
+        if self.verifier is not None and not self.verifier.verify(image, int(order[0])):
+            return LocalizeResult(())
+        return LocalizeResult(
+            tuple(Hypothesis(SE2(*self.places.poses[k]), float(p[k])) for k in order.tolist())
         )
+
+    @staticmethod
+    def train(
+        images: np.ndarray,
+        poses_xyyaw: np.ndarray,
+        config: PlaceNetConfig | None = None,
+        orb: OrbConfig | None = None,
+        verify: bool = True,
+    ) -> LearnedLocalizer:
+        """Place classes of ``poses_xyyaw``, the classifier trained on ``images``, and the
+        verifier over the same views."""
+        places = PlaceClasses(poses_xyyaw)
+        net = train_placenet(images, places.view_class, config or FROZEN_FAST)
+        verifier = OrbVerifier(images, places.view_class, orb) if verify else None
+        return LearnedLocalizer(places, net, verifier)
+
+
+def learned_localizer(
+    history: History,
+    config: PlaceNetConfig | None = None,
+    orb: OrbConfig | None = None,
+) -> LearnedLocalizer:
+    """The learned localiser of a teacher's history: trained once, then saved next to a
+    history folder (``.connav/placenet-<key>.pt``, keyed by the config and the image files'
+    hashes) and loaded from there; an in-memory history is trained every time. The default
+    training is ``FROZEN_FAST`` (frozen backbone; the paper's 3e-5 × 5 epochs underfits a
+    head trained from scratch, docs/transfer.md)."""
+    cfg = config or FROZEN_FAST
+    places = PlaceClasses(history.poses)
+    path = None
+    if history.folder is not None:
+        h = hashlib.sha256(repr(cfg).encode())
+        h.update(np.ascontiguousarray(history.poses).tobytes())
+        for p in history.image_paths:
+            h.update(p.name.encode())
+            h.update(hashlib.sha256(p.read_bytes()).digest())
+        path = history.folder / ".connav" / f"placenet-{h.hexdigest()[:16]}.pt"
+    if path is not None and path.is_file():
+        net = load_placenet(path)
+    else:
+        net = train_placenet(history.rgb, places.view_class, cfg)
+        if path is not None:
+            path.parent.mkdir(exist_ok=True)
+            net.save(path)
+    return LearnedLocalizer(places, net, OrbVerifier(history.rgb, places.view_class, orb))
