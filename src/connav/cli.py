@@ -534,6 +534,56 @@ def episode_batch(
         typer.echo(json.dumps(row))
 
 
+@app.command("sweep")
+def sweep(
+    config: Annotated[
+        Path | None, typer.Argument(help="Sweep config YAML (fields of SweepConfig).")
+    ] = None,
+    db: Annotated[Path | None, typer.Option(help="SQLite results file (required).")] = None,
+    preset: Annotated[str | None, typer.Option(help="A named sweep instead: paper.")] = None,
+    executor: Annotated[str, typer.Option(help="serial | process | ray")] = "serial",
+    workers: Annotated[
+        int, typer.Option(help="process: processes; ray: actors (default: all cores).")
+    ] = 0,
+    address: Annotated[
+        str | None, typer.Option(help="ray: the cluster to join (default: start one here).")
+    ] = None,
+    resume: Annotated[bool, typer.Option(help="Skip the episodes already in --db.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar on stderr.")] = True,
+) -> None:
+    """Run a grid of episodes (scenes × scenarios × targets × seeds × methods × P^E) into a
+    SQLite file, one committed row per episode; print the summary per configuration."""
+    from connav.eval.batch import summarise
+    from connav.eval.runner import load_rows, load_sweep_config, run_sweep
+    from connav.eval.runner import preset as sweep_preset
+
+    try:
+        if db is None:
+            raise ConnavError("give --db RESULTS.sqlite")
+        if (config is None) == (preset is None):
+            raise ConnavError("give either CONFIG.yaml or --preset NAME (e.g. --preset paper)")
+        cfg = load_sweep_config(config) if config is not None else sweep_preset(str(preset))
+        res = run_sweep(
+            cfg,
+            db,
+            executor=executor,
+            workers=workers or None,
+            address=address,
+            resume=resume,
+            progress=progress,
+        )
+        rows = load_rows(db)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    for row in summarise(rows):
+        typer.echo(json.dumps(row))
+    typer.echo(
+        f"sweep: {res.ran} episodes run, {res.skipped} already in {db}, "
+        f"{res.tasks} in the grid ({res.wall_s:.1f} s)",
+        err=True,
+    )
+
+
 @app.command("bench")
 def bench(
     seed: Annotated[int, typer.Option(help="House seed.")] = 0,

@@ -166,6 +166,11 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
 
 
 def load_config(cls: type[T], path: str | Path) -> T:
+    return from_dict(cls, load_yaml_mapping(path))
+
+
+def load_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """The top-level mapping of a YAML config file; one clear error for anything else."""
     p = Path(path)
     if not p.is_file():
         raise ConnavError(f"config file not found: {p}")
@@ -178,7 +183,7 @@ def load_config(cls: type[T], path: str | Path) -> T:
         raise ConnavError(f"config file {p} is not valid YAML: {one_line}") from exc
     if not isinstance(data, dict):
         raise ConnavError(f"config file {p} must hold a mapping at the top level")
-    return from_dict(cls, data)
+    return data
 
 
 def dump_config(cfg: Any) -> str:

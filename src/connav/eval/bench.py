@@ -124,7 +124,53 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
         )
     results.extend(_navigation_benchmarks(scene, quick))
     results.extend(_proxy_benchmarks(scene, quick))
+    results.extend(_sweep_benchmarks(scene, quick))
     return results
+
+
+def _sweep_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
+    """The same small sweep (``wo_merge`` and ``frontier`` on 6 targets, scenario start,
+    200 actions at most) with the serial and the process executor (2 workers), each timed
+    once from a fresh database: the process pool's speed-up."""
+    import os
+
+    from connav.agent import AgentConfig
+    from connav.eval.runner import SweepConfig, run_sweep
+    from connav.world.scene import Scene
+
+    assert isinstance(scene, Scene)
+    tmp = Path(tempfile.mkdtemp(prefix="connav-bench-sweep-"))
+    try:
+        scene.save(tmp / "scene")
+        ids = [o.id for o in scene.targets][: 2 if quick else 6]
+        cfg = SweepConfig(
+            scenes=(str(tmp / "scene"),),
+            scenarios=("start",),
+            methods=("wo_merge", "frontier"),
+            targets=tuple(ids),
+            agent=AgentConfig(max_steps=200),
+        )
+        out = []
+        times: dict[str, float] = {}
+        for executor, workers in (("serial", None), ("process", 2)):
+            t0 = time.perf_counter()
+            run_sweep(cfg, tmp / f"{executor}.sqlite", executor, workers, progress=False)
+            times[executor] = (time.perf_counter() - t0) * 1000.0
+            out.append(
+                _result(
+                    f"sweep of {2 * len(ids)} episodes, {executor} executor",
+                    [times[executor]],
+                    f"{workers or 1} worker(s), {os.cpu_count()} cores"
+                    + (
+                        f"; {times['serial'] / times['process']:.2f}x the serial speed"
+                        if executor == "process"
+                        else ""
+                    ),
+                )
+            )
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
@@ -200,9 +246,11 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
             f"map of {student.object_map.n_views} views",
         )
     )
-    for method in ("wo_merge", "frontier"):
-        times = [runner.run(t, "start", method, 0).wall_s * 1000.0 for t in targets]
-        out.append(_result(f"one episode end to end ({method}, scenario start)", times))
+    for method in ("wo_merge", "frontier", "proposed"):
+        for scenario in ("start", "start_goal"):
+            # proposed: the teacher's side (recording, structuring) is excluded from wall_s.
+            times = [runner.run(t, scenario, method, 0).wall_s * 1000.0 for t in targets]
+            out.append(_result(f"one episode end to end ({method}, {scenario})", times))
     return out
 
 

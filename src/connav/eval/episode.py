@@ -132,6 +132,12 @@ class EpisodeRunner:
             self._proxies[key] = StudentProxy(history, self.matcher, top_k=transfer.top_k)
         return self._proxies[key]
 
+    def forget_teachers(self) -> None:
+        """Drop the cached proxies (teacher histories, their codes and localisers): a sweep
+        calls this when it moves on to the next (scenario, target), or memory grows by ~20 MB
+        per episode."""
+        self._proxies.clear()
+
     def target_code(self, target_id: int) -> np.ndarray:
         """The cell head's code of the target image (what a student would send a proxy)."""
         if target_id not in self._codes:

@@ -308,6 +308,8 @@ class StackedViews:
         band = config.surface_band_m
         self._seen_free = self.dist < self.surf - band
         self._paper_keep = self.dist <= self.surf + band
+        # One flat index into the (N, w) per-column arrays: a single gather per query.
+        self._view_col = self.view.astype(np.int64) * self.block_range.shape[2] + self.feat_col
 
     def __len__(self) -> int:
         return len(self.block_range)
@@ -330,13 +332,14 @@ class StackedViews:
             best_row = np.argmax(s, axis=1)  # (N, w)
             flat = np.take_along_axis(s, best_row[:, None, :], axis=1)[:, 0, :]
             place = np.take_along_axis(self.block_range, best_row[:, None, :], axis=1)[:, 0, :]
-            target_range = np.minimum(place[self.view, self.feat_col], cfg.radius_m)
+            target_range = np.minimum(place.ravel()[self._view_col], cfg.radius_m)
             at_target = np.abs(self.dist - target_range) <= cfg.surface_band_m
             keep = at_target | self._seen_free
             g = self._g(flat)
-            ev = np.where(at_target, g[self.view, self.feat_col], -cfg.free_evidence)
+            ev = np.where(at_target, g.ravel()[self._view_col], -cfg.free_evidence)
             weights = ev[keep]
         cells = self.cells[keep]
         lo = np.bincount(cells, weights=weights, minlength=size).reshape(self.grid.shape)
-        covered = np.bincount(cells, minlength=size).reshape(self.grid.shape) > 0
-        return lo.astype(np.float32), covered
+        covered = np.zeros(size, dtype=bool)
+        covered[cells] = True
+        return lo.astype(np.float32), covered.reshape(self.grid.shape)

@@ -20,7 +20,6 @@ weights the package ships are loaded by :func:`load_cell_head` with no argument.
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -34,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from connav.errors import ConnavError
-from connav.fileio import atomic_write_many
+from connav.perception.blobs import load_blob, save_blob
 
 #: The file the package ships, trained for the default backbone.
 DEFAULT_HEAD_FILE = "cell_head_efficientnet_lite0.pt"
@@ -104,19 +103,17 @@ class CellHead(nn.Module):
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> None:
-        buf = io.BytesIO()
-        torch.save(
+        save_blob(
+            path,
+            _FORMAT,
             {
-                "format": _FORMAT,
                 "config": asdict(self.config),
                 "meta": self.meta,
                 "state_dict": {
                     k: v.detach().to(torch.float16) for k, v in self.state_dict().items()
                 },
             },
-            buf,
         )
-        atomic_write_many({Path(path): buf.getvalue()})
 
 
 def load_cell_head(path: str | Path | None = None) -> CellHead:
@@ -125,15 +122,7 @@ def load_cell_head(path: str | Path | None = None) -> CellHead:
         ref = resources.files("connav.perception").joinpath("weights", DEFAULT_HEAD_FILE)
         with resources.as_file(ref) as p:
             return load_cell_head(p)
-    path = Path(path)
-    if not path.is_file():
-        raise ConnavError(f"cell head weights {path} not found")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a corrupt file
-        raise ConnavError(f"cell head weights {path} are unreadable: {exc}") from exc
-    if not isinstance(blob, dict) or blob.get("format") != _FORMAT:
-        raise ConnavError(f"cell head weights {path}: not a connav cell head (format {_FORMAT})")
+    blob = load_blob(path, "cell head weights", _FORMAT)
     try:
         head = CellHead(CellHeadConfig(**blob["config"]))
         head.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()}, strict=True)

@@ -19,7 +19,6 @@ the training views of the top class and a homography is fitted with RANSAC; too 
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -32,8 +31,8 @@ import torch
 from torch import nn
 
 from connav.errors import ConnavError
-from connav.fileio import atomic_write_many
 from connav.perception.backbones import Backbone, make_backbone
+from connav.perception.blobs import load_blob, save_blob
 
 _FORMAT = 1
 
@@ -153,31 +152,21 @@ class PlaceNet(nn.Module):
             state["backbone"] = {
                 k: v.detach().clone() for k, v in self.backbone.model.state_dict().items()
             }
-        buf = io.BytesIO()
-        torch.save(
+        save_blob(
+            path,
+            _FORMAT,
             {
-                "format": _FORMAT,
                 "config": asdict(self.config),
                 "n_classes": self.n_classes,
                 "meta": self.meta,
                 "state": state,
             },
-            buf,
         )
-        atomic_write_many({Path(path): buf.getvalue()})
 
 
 def load_placenet(path: str | Path) -> PlaceNet:
     """Load a classifier saved by :meth:`PlaceNet.save`."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConnavError(f"place classifier {path} not found")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a corrupt file
-        raise ConnavError(f"place classifier {path} is unreadable: {exc}") from exc
-    if not isinstance(blob, dict) or blob.get("format") != _FORMAT:
-        raise ConnavError(f"place classifier {path}: not a connav place classifier")
+    blob = load_blob(path, "place classifier", _FORMAT)
     try:
         net = PlaceNet(int(blob["n_classes"]), PlaceNetConfig(**blob["config"]))
         net.head.load_state_dict(blob["state"]["head"], strict=True)
