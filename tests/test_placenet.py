@@ -164,3 +164,25 @@ def test_learned_localizer_answers_top_classes_or_novel() -> None:
         loc.localize(None)
     with pytest.raises(ConnavError, match="knows 3 places"):
         LearnedLocalizer(PlaceClasses(poses[:6]), loc.classifier, None)
+
+
+def test_localizer_evaluation_on_the_tiny_house(tiny) -> None:  # type: ignore[no-untyped-def]
+    """The figures are fractions of the counts they say, and the effective P^E is the share of
+    wrong answers among the accepted revisits."""
+    from connav.eval.localizer_eval import evaluate_localizer
+
+    torch.set_num_threads(1)
+    res = evaluate_localizer(tiny.scene, config=FAST, teacher_px=64, student_px=64, max_queries=20)
+    assert 0 < res.held_out <= res.teacher_views // 4 + 1  # 20 % of the half held out
+    assert 0 < res.revisits <= 20 and res.novel <= 20
+    assert len(res.revisit_inliers) == res.revisits == len(res.revisit_correct)
+    accepted = res.revisit_inliers >= OrbConfig().min_inliers
+    assert res.revisit_accepted == pytest.approx(accepted.mean())
+    if accepted.any():
+        right = res.revisit_correct[accepted].mean()
+        assert res.effective_p_e == pytest.approx(1.0 - right)
+    for v in (res.held_out_top1, res.held_out_top5, res.revisit_top1):
+        assert 0.0 <= v <= 1.0
+    assert res.held_out_top5 >= res.held_out_top1
+    assert set(res.as_dict()) >= {"effective_p_e", "novel_rejected", "held_out_top1"}
+    assert "revisit_inliers" not in res.as_dict()

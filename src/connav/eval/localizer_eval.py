@@ -18,6 +18,7 @@ Ground truth is read here, and only here, to score the answers.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,8 +75,6 @@ def evaluate_localizer(
     jitter_m: float = 0.3,
     jitter_deg: float = 15.0,
 ) -> LocalizerEval:
-    import time
-
     cfg = world or WorldConfig()
     sim = IndoorSim(scene, cfg)
     tour = teacher_tour(sim.nav, seed)
