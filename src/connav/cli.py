@@ -584,6 +584,22 @@ def sweep(
     )
 
 
+@app.command("report")
+def report(
+    db: Annotated[Path, typer.Option(help="SQLite results file of a sweep.")],
+    out: Annotated[Path, typer.Option(help="Output folder.")],
+) -> None:
+    """The paper's figure, the summary table (CSV, Markdown) and an HTML page from --db."""
+    from connav.eval.report import write_report
+    from connav.eval.runner import load_meta, load_rows
+
+    try:
+        page = write_report(load_rows(db), out, load_meta(db))
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(str(page))
+
+
 @app.command("bench")
 def bench(
     seed: Annotated[int, typer.Option(help="House seed.")] = 0,
@@ -600,8 +616,12 @@ def bench(
 def demo(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/demo"),
     seed: Annotated[int, typer.Option(help="House seed.")] = 0,
+    targets: Annotated[int, typer.Option(help="Targets of the small experiment.")] = 8,
+    workers: Annotated[int, typer.Option(help="Processes (default: all cores).")] = 0,
 ) -> None:
-    """Generate a house, draw its map and target gallery, and render a few views."""
+    """Generate a house, draw its map, target gallery and a few views; run a small version of
+    the paper's experiment on it (both scenarios, ``proposed`` at P^E 0, 0.5 and 1, the two
+    baselines) into OUT/results.sqlite and write OUT/report.html. A rerun resumes."""
     from connav import viz
     from connav.fileio import write_png
     from connav.world.houses import generate_house
@@ -623,10 +643,23 @@ def demo(
         cam = dataclasses.replace(cfg.camera, width_px=320, height_px=240)
         for i in range(4):
             write_png(out / f"view_{i}.png", renderer.render(nav.sample_free_pose(rng), cam).rgb)
+        from connav.eval.report import write_report
+        from connav.eval.runner import SweepConfig, load_meta, load_rows, run_sweep
+
+        sweep_cfg = SweepConfig(
+            scenes=(str(scene_dir),),
+            p_errors=(0.0, 0.5, 1.0),
+            targets=targets,
+            scene_cache=str(out / "scenes"),
+        )
+        db = out / "results.sqlite"
+        res = run_sweep(sweep_cfg, db, "process", workers or None, resume=True)
+        page = write_report(load_rows(db), out, load_meta(db))
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(
-        f"demo: {len(scene.targets)} targets; wrote {out}/map.png, targets.png, view_0..3.png "
+        f"demo: {len(scene.targets)} targets; wrote {out}/map.png, targets.png, view_0..3.png; "
+        f"{res.ran} episodes run ({res.skipped} already there), report {page} "
         f"({time.perf_counter() - t0:.1f} s)"
     )
 

@@ -22,16 +22,21 @@ from connav.world.render import Renderer, topdown
 from connav.world.scene import Scene
 
 
-def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> None:
-    """Save ``fig`` as PNG atomically and close it."""
+def figure_png(fig: Figure, dpi: int = 110) -> bytes:
+    """``fig`` as PNG bytes; the figure is closed."""
     import io
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
+    return buf.getvalue()
+
+
+def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> None:
+    """Save ``fig`` as PNG atomically and close it."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_many({p: buf.getvalue()})
+    atomic_write_many({p: figure_png(fig, dpi)})
 
 
 def birdseye_figure(scene: Scene, nav: NavGrid, renderer: Renderer) -> Figure:
