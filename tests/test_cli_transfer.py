@@ -92,3 +92,33 @@ def test_episode_run_learned_localizer(scene_dir: Path, tmp_path: Path) -> None:
     assert rec["localizer"] == "learned" and rec["p_e"] is None and rec["localizations"] >= 1
     assert_error(run("localizer-eval", "--scene", scene_dir, "--setting", "best"),
                  "unknown --setting")  # fmt: skip
+
+
+@pytest.mark.slow
+def test_readme_proxy_example_runs(scene_dir: Path, tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The README's Python example, as printed, on a recorded history and a target image."""
+    import re
+
+    import numpy as np
+
+    from connav.config import WorldConfig
+    from connav.fileio import write_png
+    from connav.world.navgrid import NavGrid
+    from connav.world.render import Renderer
+    from connav.world.scene import Scene
+    from connav.world.targets import target_images
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    block = re.search(r"readme-proxy-example.*?```python\n(.*?)```", readme, re.S)
+    assert block is not None
+    assert_ok(run("history", "record", "--scene", scene_dir, "--target", 0,
+                  "--out", tmp_path / "hist7", "--camera-px", 96))  # fmt: skip
+    scene, cfg = Scene.load(scene_dir), WorldConfig()
+    renderer = Renderer(scene)
+    nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
+    _, images = target_images([scene.object(0)], nav, renderer, 0, cfg.target_image)
+    write_png(tmp_path / "target.png", np.asarray(images[0], dtype=np.uint8))
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block.group(1), "README.md", "exec"), {})
+    assert (tmp_path / "teacher_map.png").stat().st_size > 1000
+    assert list((tmp_path / "hist7" / ".connav").glob("codes-*.npy"))

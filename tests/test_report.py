@@ -164,3 +164,11 @@ def test_demo_writes_the_report(tmp_path: Path) -> None:
     again = run("demo", "--out", out, "--targets", 1, "--workers", 2)
     assert_ok(again)
     assert "0 episodes run (10 already there)" in again.stdout
+
+
+def test_reproduce_refuses_a_bad_executor_before_running(tmp_path: Path) -> None:
+    from test_cli import assert_error, run
+
+    out = tmp_path / "rep"
+    assert_error(run("reproduce", "--out", out, "--executor", "gpu"), "unknown executor",
+                 absent=(out,))  # fmt: skip

@@ -600,6 +600,28 @@ def report(
     typer.echo(str(page))
 
 
+@app.command("reproduce")
+def reproduce(
+    out: Annotated[Path, typer.Option(help="Output folder (results.sqlite, the report).")] = Path(
+        "out/reproduce"
+    ),
+    executor: Annotated[str, typer.Option(help="serial | process | ray")] = "process",
+    workers: Annotated[int, typer.Option(help="Processes or actors (default: all cores).")] = 0,
+) -> None:
+    """The paper's experiment (`sweep --preset paper`, 1,600 episodes) and its report, in OUT;
+    a rerun resumes where a stopped one ended."""
+    from connav.eval.report import write_report
+    from connav.eval.runner import load_meta, load_rows, preset, run_sweep
+
+    try:
+        db = out / "results.sqlite"
+        run_sweep(preset("paper"), db, executor, workers or None, resume=True)
+        page = write_report(load_rows(db), out, load_meta(db))
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(str(page))
+
+
 @app.command("bench")
 def bench(
     seed: Annotated[int, typer.Option(help="House seed.")] = 0,
