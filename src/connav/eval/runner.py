@@ -919,6 +919,8 @@ def _run_ray(
                     num_cpus=workers or os.cpu_count() or 1,
                     include_dashboard=False,
                     logging_level="WARNING",
+                    # A local cluster serves this machine only: keep its sockets on loopback.
+                    _node_ip_address="127.0.0.1",
                 )
         except Exception as exc:
             raise ConnavError(f"cannot start or reach Ray: {' '.join(str(exc).split())}") from exc
