@@ -16,6 +16,7 @@ checks everything up front and raises one :class:`HistoryError` naming the file 
 from __future__ import annotations
 
 import csv
+import hashlib
 import itertools
 import json
 import math
@@ -24,6 +25,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -82,6 +84,13 @@ class History:
 
     def pose(self, i: int) -> SE2:
         return SE2(*self.poses[i])
+
+    def hash_images_into(self, h: Any) -> None:
+        """Feed each image file's name and SHA-256 to the hash ``h`` (a ``hashlib`` object):
+        the part of a cache key next to the folder that says which views it was made from."""
+        for p in self.image_paths:
+            h.update(p.name.encode())
+            h.update(hashlib.sha256(p.read_bytes()).digest())
 
 
 def _read_rgb(path: Path, cam: CameraConfig) -> np.ndarray:

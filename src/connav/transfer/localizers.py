@@ -240,9 +240,7 @@ def learned_localizer(
     if history.folder is not None:
         h = hashlib.sha256(repr(cfg).encode())
         h.update(np.ascontiguousarray(history.poses).tobytes())
-        for p in history.image_paths:
-            h.update(p.name.encode())
-            h.update(hashlib.sha256(p.read_bytes()).digest())
+        history.hash_images_into(h)
         path = history.folder / ".connav" / f"placenet-{h.hexdigest()[:16]}.pt"
     if path is not None and path.is_file():
         net = load_placenet(path)

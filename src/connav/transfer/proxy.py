@@ -109,9 +109,7 @@ class StudentProxy:
         for v in self.matcher.head.state_dict().values():
             h.update(v.numpy().tobytes())
         h.update(self.matcher.head.config.backbone.encode())
-        for p in self.history.image_paths:
-            h.update(p.name.encode())
-            h.update(hashlib.sha256(p.read_bytes()).digest())
+        self.history.hash_images_into(h)
         return h.hexdigest()[:16]
 
     def _codes(self) -> np.ndarray:
