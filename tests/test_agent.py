@@ -42,6 +42,24 @@ def test_frontier_baseline_is_seeded(runner: EpisodeRunner) -> None:
     assert a.trace.positions_world == b.trace.positions_world
 
 
+def test_object_map_views(runner: EpisodeRunner) -> None:
+    """look_around: the first view and the turns once around feed the object map; every:
+    every action's view does. The obstacle map is built from every action either way."""
+    target = runner.scene.targets[3].id
+    counts = {}
+    for views in ("look_around", "every"):
+        cfg = AgentConfig(max_steps=60, object_map_views=views)
+        res = runner.run(target, "start", "wo_merge", 0, cfg)
+        res.student.flush_views()
+        counts[views] = (res.student.object_map.n_views, res.trace.steps)
+    n_spin, steps = counts["look_around"]
+    turns_once_around = 8  # 360° / 45°
+    assert n_spin % turns_once_around == 1 and turns_once_around < n_spin < steps
+    assert counts["every"][0] == counts["every"][1] + 1  # the first view and one per action
+    with pytest.raises(ConnavError, match="object_map_views"):
+        runner.run(target, "start", "wo_merge", 0, AgentConfig(object_map_views="some"))
+
+
 def test_metrics_are_consistent_with_the_trace(runner: EpisodeRunner) -> None:
     target = runner.scene.targets[2].id
     res = runner.run(target, "start_goal", "wo_merge", 0, AgentConfig(max_steps=200))

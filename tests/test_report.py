@@ -18,6 +18,7 @@ from connav.eval.plots import spl_per_target_figure
 from connav.eval.report import (
     bootstrap_ci,
     config_label,
+    pick_episodes,
     spl_curves,
     summarise_rows,
     write_report,
@@ -106,6 +107,26 @@ def test_figure_curves_sort_each_configuration_on_its_own() -> None:
     assert len(fig.axes) == 2 and fig.axes[1].get_title() == "scenario start_goal"
 
 
+def test_pick_episodes_by_hand() -> None:
+    """start: the first configuration is proposed P^E 0 (targets 0 only): it beats wo_merge
+    by 0.1 - 0.5 there; start_goal has no wo_merge: its successes at the lowest and median
+    SPL (one success: drawn once)."""
+    picked = pick_episodes(ROWS)
+    assert [(r["scenario"], config_label(r), r["target_id"]) for r in picked] == [
+        ("start", "proposed P^E 0", 0),
+        ("start", "wo_merge", 0),
+        ("start_goal", "proposed (learned)", 0),
+    ]
+    extra = [row("start_goal", "wo_merge", t, s) for t, s in ((0, 0.2), (1, 0.4))]
+    extra += [row("start_goal", "proposed", 1, 0.3, localizer="learned")]
+    picked = pick_episodes(ROWS + extra)
+    # start_goal: learned beats wo_merge by 0.7 on target 0, loses by 0.1 on target 1.
+    assert [(config_label(r), r["target_id"]) for r in picked[2:]] == [
+        ("proposed (learned)", 0),
+        ("wo_merge", 0),
+    ]
+
+
 def test_write_report_files(tmp_path: Path) -> None:
     page = write_report(ROWS, tmp_path / "rep", {"code_version": "abc123", "config": "x: 1"})
     out = tmp_path / "rep"
@@ -129,7 +150,7 @@ def test_report_command_on_a_real_sweep(house, tmp_path: Path) -> None:  # type:
     cfg = SweepConfig(
         scenes=(str(tmp_path / "scene"),),
         scenarios=("start",),
-        methods=("frontier", "proposed"),
+        methods=("frontier", "proposed", "wo_merge"),
         p_errors=(0.0,),
         targets=2,
         agent=AgentConfig(max_steps=20),
@@ -141,7 +162,12 @@ def test_report_command_on_a_real_sweep(house, tmp_path: Path) -> None:  # type:
     assert (tmp_path / "out" / "report.html").is_file()
     text = (tmp_path / "out" / "summary.csv").read_text()
     assert "proposed P^E 0" in text and "frontier" in text
-    assert len(load_rows(db)) == 4
+    # One scenario: proposed and wo_merge on one target, re-run with the store's metrics.
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert len(list((tmp_path / "out").glob("episode_*.png"))) == page.count("<figure>") == 2
+    assert "proposed P^E 0: SPL" in page and "wo_merge: SPL" in page
+    assert "code changed" not in page
+    assert len(load_rows(db)) == 6
     assert_error(run("report", "--db", tmp_path / "none.sqlite", "--out", tmp_path / "o2"),
                  "none.sqlite", absent=(tmp_path / "o2",))  # fmt: skip
 

@@ -249,6 +249,71 @@ def test_range_is_horizontal_distance() -> None:
     assert not sim.target_detected(3)
 
 
+def _fan_detects(sim: IndoorSim, target_id: int) -> bool:
+    """The detector without its range pre-check: cast the whole fan (an independent route)."""
+    from connav.world.sim import detector_fan
+
+    pose = sim.true_pose_world()
+    cam = sim.config.camera
+    c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    dirs = (detector_fan(sim.config) @ rot.T).astype(np.float32)
+    eye = np.tile(np.array([pose.x_m, pose.y_m, cam.height_m], dtype=np.float32), (len(dirs), 1))
+    hits = sim.renderer.cast(eye, dirs)
+    obj = np.where(hits.hit, sim.renderer.face_object[np.maximum(hits.face, 0)], -1)
+    horizontal = hits.distance_m * np.hypot(dirs[:, 0], dirs[:, 1])
+    return bool(np.any((obj == target_id) & (horizontal <= sim.config.detector.range_m)))
+
+
+def test_range_precheck_never_changes_the_detector(house: World) -> None:
+    """Poses all round targets, near and far: the pre-check skips the fan only where the fan
+    could not fire."""
+    sim = sim_of(house)
+    rng = np.random.default_rng(4)
+    seen = 0
+    for obj in house.scene.targets[:6]:
+        c = obj.centre[:2]
+        for _ in range(40):
+            r, a = rng.uniform(0.3, 2.5), rng.uniform(-math.pi, math.pi)
+            xy = c + r * np.array([math.cos(a), math.sin(a)])
+            if not house.nav.is_traversable(xy[None])[0]:
+                continue
+            # Facing the target give or take 30°, so that about half the poses see it.
+            yaw = math.atan2(c[1] - xy[1], c[0] - xy[0]) + rng.uniform(-0.5, 0.5)
+            sim.reset(SE2(float(xy[0]), float(xy[1]), yaw))
+            want = _fan_detects(sim, obj.id)
+            assert sim.target_detected(obj.id) is want
+            seen += want
+    assert seen >= 10  # the check compared detections, not only misses
+
+
+# ---------------------------------------------------------------- depth-only observations
+
+
+def test_depth_only_step_matches_the_full_render(house: World) -> None:
+    sim = sim_of(house)
+    cam = house.config.camera
+    sim.reset(house.nav.sample_free_pose(np.random.default_rng(2)))
+    for action in ("turn_left", "forward", "turn_right"):
+        obs = sim.step(action, rgb=False, depth_stride=2)
+        full = house.renderer.render(sim.true_pose_world(), cam)
+        assert obs.rgb is None
+        assert obs.depth_m.shape == (cam.height_px, cam.width_px)
+        np.testing.assert_array_equal(obs.depth_m[::2, ::2], full.depth_m[::2, ::2])
+        assert np.isnan(obs.depth_m[1::2]).all() and np.isnan(obs.depth_m[:, 1::2]).all()
+    # Stride 1 measures every pixel, as the full render does.
+    np.testing.assert_array_equal(
+        house.renderer.depth(sim.true_pose_world(), cam, 1),
+        house.renderer.render(sim.true_pose_world(), cam).depth_m,
+    )
+
+
+@pytest.mark.parametrize("stride", [0, -1, 1.5, True])
+def test_depth_stride_must_be_a_positive_integer(house: World, stride: object) -> None:
+    with pytest.raises(ValueError, match="stride"):
+        house.renderer.depth(SE2(0.0, 0.0, 0.0), house.config.camera, stride)  # type: ignore[arg-type]
+
+
 # ---------------------------------------------------------------- determinism
 
 ROLLOUT = [

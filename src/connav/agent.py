@@ -10,12 +10,14 @@ Methods (:data:`METHODS`):
   secondary. A teacher that does not answer leaves the student on its own (``wo_merge``),
   and the trace records it.
 
-Loop: observe (RGB-D) → update the obstacle map and the student's object map (cells within
+Loop: observe → update the obstacle map (depth, every action) and the student's object map
+(RGB through the CNN, the views of each look-around by default; cells within
 ``visited_radius_m`` of a visited pose are target-free) → the global planner picks a frontier
 sub-goal → the local planner drives there with four moves, and the robot looks once around at
-the sub-goal → … until the ideal detector fires (success) or the step budget ends (failure). At
-the start the robot turns once around in place to see where it stands. The agent sees only its observations (images, depth, its pose in
-its own frame) and the target image; the simulator's ground truth stays in the simulator.
+the sub-goal → … until the ideal detector fires (success) or the step budget ends (failure).
+At the start the robot turns once around in place to see where it stands. The agent sees only
+its observations (images, depth, its pose in its own frame) and the target image; the
+simulator's ground truth stays in the simulator.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from connav.transfer.transport import TeacherClient
 from connav.world.sim import IndoorSim, Observation
 
 METHODS = ("wo_merge", "frontier", "proposed")
+OBJECT_MAP_VIEWS = ("look_around", "every")
 _PLANNER_OF = {"wo_merge": "info_gain", "frontier": "random_frontier", "proposed": "info_gain"}
 
 
@@ -51,6 +54,10 @@ class AgentConfig:
     initial_spin: bool = True
     look_around_at_subgoals: bool = True  # turn once around at each reached sub-goal
     object_map: ObjectMapConfig = field(default_factory=ObjectMapConfig)
+    # Which views feed the object map (through the CNN): "look_around" — the first view and
+    # the views of the turns once around (at the start, at sub-goals); "every" — every action's
+    # view. Between look-arounds the robot observes depth only (obstacle map, detector).
+    object_map_views: str = "look_around"
 
 
 @dataclass
@@ -83,6 +90,11 @@ class Student:
     ) -> None:
         if config.method not in _PLANNER_OF:
             raise ConnavError(f"unknown method {config.method!r} (known: {', '.join(METHODS)})")
+        if config.object_map_views not in OBJECT_MAP_VIEWS:
+            raise ConnavError(
+                f"unknown object_map_views {config.object_map_views!r} "
+                f"(known: {', '.join(OBJECT_MAP_VIEWS)})"
+            )
         self.sim = sim
         self.target_code = target_code
         self.matcher = matcher
@@ -109,13 +121,13 @@ class Student:
         self.collided = False
         # Views waiting for the object map: only the global planner reads it, so the views
         # between two planning steps go through the CNN in one batch (≈ 3× cheaper per view).
-        self._pending: list[Observation] = []
+        self._pending: list[tuple[np.ndarray, Observation]] = []  # (its RGB, the view)
         self.teacher = teacher if config.method == "proposed" else None
         self.teacher_map: SparseMap | None = None
         self.teacher_aligned: list[np.ndarray] = []
         # The top hypothesis' aligned map at the first alignment (kept for the figures).
         self.first_top_aligned: np.ndarray | None = None
-        self._views: list[Observation] = []
+        self._views: list[tuple[np.ndarray, Observation]] = []
 
     def _disk(self, radius_m: float) -> np.ndarray:
         return disk_cells(radius_m / self.grid.resolution_m)
@@ -143,11 +155,12 @@ class Student:
         rc = self.grid.world_to_cell(seg)
         rc = rc[self.grid.in_bounds(rc)]
         self.trail[rc[:, 0], rc[:, 1]] = True
-        if self.teacher is not None:
-            # The latest views, for localisation queries (proposed only).
-            self._views = [*self._views[-15:], obs]
-        if self.config.method != "frontier":
-            self._pending.append(obs)
+        if obs.rgb is not None:
+            if self.teacher is not None:
+                # The latest views, for localisation queries (proposed only).
+                self._views = [*self._views[-15:], (obs.rgb, obs)]
+            if self.config.method != "frontier":
+                self._pending.append((obs.rgb, obs))
         self.trace.poses_own.append(obs.pose.as_tuple())
         world = self.sim.true_pose_world()
         self.trace.positions_world.append((world.x_m, world.y_m))
@@ -156,9 +169,9 @@ class Student:
         """Put the pending views into the object map (one CNN batch)."""
         if not self._pending:
             return
-        codes = self.matcher.view_codes(np.stack([o.rgb for o in self._pending]))
+        codes = self.matcher.view_codes(np.stack([rgb for rgb, _ in self._pending]))
         sims = self.matcher.scores(self.target_code, codes)
-        for o, s in zip(self._pending, sims):
+        for (_, o), s in zip(self._pending, sims):
             self.object_map.add_view(o.depth_m, o.pose, s)
         self._pending = []
 
@@ -185,14 +198,14 @@ class Student:
         self.teacher_map = self.teacher.object_map(self.target_code)
         self._note_errors()
 
-    def localize(self, views: list[Observation]) -> None:
+    def localize(self, views: list[tuple[np.ndarray, Observation]]) -> None:
         """Ask where a view stands on the teacher's map, trying ``views`` (the look-around
         just made) in turn until an answer is not ``novel``; align the teacher's map under each
         hypothesis of that answer. All answers ``novel`` keeps the previous alignment."""
         if self.teacher is None or self.teacher_map is None:
             return
-        for view in views:
-            reply = self.teacher.localize(view.rgb)
+        for rgb, view in views:
+            reply = self.teacher.localize(rgb)
             self._note_errors()
             if reply is None:
                 return  # the teacher is gone or broken: do not keep asking now
@@ -238,9 +251,18 @@ class Student:
         )
 
     # ------------------------------------------------------------------ acting
-    def _act(self, action: str, target_id: int) -> bool:
-        """One action; True when the episode is over (success or budget)."""
-        obs = self.sim.step(action)
+    def _wants_rgb(self, looking: bool) -> bool:
+        """Whether this action's view goes to the CNN (object map, localisation queries)."""
+        if self.config.method == "frontier":
+            return False
+        return looking or self.config.object_map_views == "every"
+
+    def _act(self, action: str, target_id: int, looking: bool = False) -> bool:
+        """One action; True when the episode is over (success or budget). ``looking``: the
+        action is a turn of a look-around."""
+        rgb = self._wants_rgb(looking)
+        stride = 1 if rgb else self.occupancy.config.pixel_stride
+        obs = self.sim.step(action, rgb=rgb, depth_stride=stride)
         self.trace.steps += 1
         self.collided = obs.collided
         if obs.collided:
@@ -272,7 +294,7 @@ class Student:
         """Turn once around in place, observing; True when the episode is over. A full turn,
         so the heading stays on the grid's axes."""
         turns = int(round(2 * math.pi / math.radians(self.world.robot.turn_deg)))
-        return any(self._act("turn_left", target_id) for _ in range(turns))
+        return any(self._act("turn_left", target_id, looking=True) for _ in range(turns))
 
     def run(self, target_id: int, first: Observation) -> EpisodeTrace:
         """Drive until the detector fires or the budget ends. ``target_id`` is used only by

@@ -35,6 +35,10 @@ head_app = typer.Typer(no_args_is_help=True, help="Train and measure the per-cel
 app.add_typer(head_app, name="head")
 history_app = typer.Typer(no_args_is_help=True, help="Record and check teacher histories.")
 app.add_typer(history_app, name="history")
+proxy_app = typer.Typer(
+    no_args_is_help=True, help="Serve a teacher's history to students over the network."
+)
+app.add_typer(proxy_app, name="proxy")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -71,11 +75,6 @@ def parse_pose(text: str) -> SE2:
     if not all(math.isfinite(v) for v in (x, y, yaw)):
         raise ConnavError(f"pose must be finite, got {text!r}")
     return SE2(x, y, yaw)
-
-
-def _logit(p: np.ndarray) -> np.ndarray:
-    q = np.clip(p, 1e-4, 1 - 1e-4)
-    return np.log(q / (1 - q)).astype(np.float32)
 
 
 def _fail(exc: Exception) -> None:
@@ -395,6 +394,90 @@ def history_localizer(
     typer.echo(json.dumps({"places": len(loc.places), **loc.classifier.meta}))
 
 
+@proxy_app.command("keygen")
+def proxy_keygen(
+    folder: Annotated[Path, typer.Argument(help="Folder for the key files.")],
+    name: Annotated[str, typer.Option(help="The key's name: NAME.key and NAME.key_secret.")],
+) -> None:
+    """Write a CurveZMQ keypair: NAME.key (public, to hand out) and NAME.key_secret (keep)."""
+    from connav.transfer.network import keygen
+
+    try:
+        public, secret = keygen(folder, name)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"public": str(public), "secret": str(secret)}))
+
+
+@proxy_app.command("serve")
+def proxy_serve(
+    history: Annotated[Path, typer.Option(help="The teacher's history folder.")],
+    bind: Annotated[
+        str, typer.Option(help="tcp://HOST:PORT to listen on (port 0: a free one).")
+    ] = "tcp://127.0.0.1:5555",
+    key: Annotated[
+        Path | None, typer.Option(help="CurveZMQ: this teacher's NAME.key_secret.")
+    ] = None,
+    allow: Annotated[
+        Path | None, typer.Option(help="CurveZMQ: folder of the students' allowed NAME.key files.")
+    ] = None,
+    deadline_s: Annotated[
+        float, typer.Option(help="An answer computed later than this (seconds) is an error reply.")
+    ] = 2.0,
+) -> None:
+    """Answer students' object-map and localize queries on a history (its learned localiser
+    trains on the first start, then is reused from HISTORY/.connav). Prints the bound endpoint
+    as JSON on stdout, one JSON log line per request on stderr; SIGTERM or Ctrl-C stops it."""
+    import logging
+    import signal
+
+    from connav.data.history import load_history
+    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+    from connav.perception.cellhead import CellMatcher
+    from connav.transfer.localizers import learned_localizer
+    from connav.transfer.network import LOG, ProxyServer, ServerKeys, parse_endpoint
+    from connav.transfer.proxy import StudentProxy
+
+    try:
+        parse_endpoint(bind, "--bind", bind=True)
+        if not (math.isfinite(deadline_s) and deadline_s > 0):
+            raise ConnavError(f"--deadline-s must be > 0, got {deadline_s}")
+        if (key is None) != (allow is None):
+            raise ConnavError("give both --key and --allow, or neither")
+        keys = ServerKeys.load(key, allow) if key is not None and allow is not None else None
+        if not history.is_dir():
+            raise ConnavError(f"history folder not found: {history}")
+        h = load_history(history)
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        LOG.addHandler(handler)
+        LOG.setLevel(logging.INFO)
+        LOG.propagate = False
+        # The first start trains the place classifier (then cached in HISTORY/.connav).
+        LOG.info(json.dumps({"event": "loading", "history": str(history), "views": len(h)}))
+        proxy = StudentProxy(h, CellMatcher(make_backbone(DEFAULT_BACKBONE)))
+        proxy.localizer = learned_localizer(h)  # as `connav history localizer`
+        server = ProxyServer(proxy, bind, keys, deadline_s)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+
+    def stop(_signum: int, _frame: object) -> None:
+        server.stop_event.set()  # the loop sees it within 0.1 s and closes everything
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+
+    def announce(endpoint: str) -> None:
+        # The endpoint once bound (a port 0 bind picks a free one), for scripts to read.
+        typer.echo(json.dumps({"endpoint": endpoint, "history": str(history)}))
+        sys.stdout.flush()
+
+    try:
+        server.serve(announce)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+
+
 @app.command("localizer-eval")
 def localizer_eval(
     scene: Annotated[Path, typer.Option(help="Scene folder.")],
@@ -429,16 +512,36 @@ def episode_run(
     method: Annotated[str, typer.Option(help="wo_merge | frontier | proposed")],
     out: Annotated[Path, typer.Option(help="Output folder (metrics.json, episode.png).")],
     seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
-    localizer: Annotated[str, typer.Option(help="proposed: the localiser.")] = "synthetic",
+    localizer: Annotated[
+        str | None,
+        typer.Option(help="proposed: synthetic (default) | learned; a --teacher runs learned."),
+    ] = None,
     pe: Annotated[float, typer.Option(help="proposed: P^E of the synthetic localiser.")] = 0.0,
     gif: Annotated[bool, typer.Option(help="Also write episode.gif of the run.")] = False,
     start: Annotated[
         str | None, typer.Option(help="Student start X,Y,YAW (world) instead of the generated one.")
     ] = None,
+    teacher: Annotated[
+        str | None,
+        typer.Option(help="proposed: ask the proxy at tcp://HOST:PORT (connav proxy serve)."),
+    ] = None,
+    teacher_key: Annotated[
+        Path | None, typer.Option(help="The teacher's public key (NAME.key) for CurveZMQ.")
+    ] = None,
+    client_key: Annotated[
+        Path | None, typer.Option(help="This student's keypair (NAME.key_secret) for CurveZMQ.")
+    ] = None,
+    teacher_timeout_s: Annotated[
+        float, typer.Option(help="Wait for one reply (seconds) before retrying.")
+    ] = 5.0,
+    teacher_retries: Annotated[
+        int, typer.Option(help="Retries of a request before the teacher is taken as gone.")
+    ] = 2,
 ) -> None:
     """Run one episode; write metrics.json and episode.png."""
     from connav import viz
     from connav.eval.episode import METHODS, EpisodeRunner, TransferConfig
+    from connav.eval.plots import episode_outcome_figure
     from connav.fileio import atomic_write_many
     from connav.world.scene import Scene
 
@@ -448,24 +551,35 @@ def episode_run(
         if scenario not in ("start", "start_goal"):
             raise ConnavError(f"unknown scenario {scenario!r} (known: start, start_goal)")
         start_pose = parse_pose(start) if start is not None else None
-        transfer = TransferConfig(localizer=localizer, p_error=pe)
+        remote = None
+        if teacher is not None:
+            from connav.transfer.network import RemoteTeacher
+
+            if method != "proposed":
+                raise ConnavError("--teacher applies to --method proposed")
+            if localizer not in (None, "learned") or pe != 0.0:
+                raise ConnavError(
+                    "a --teacher runs its own (learned) localiser: drop --localizer and --pe"
+                )
+            localizer = "learned"
+            remote = RemoteTeacher.from_options(
+                teacher, teacher_key, client_key, teacher_timeout_s, teacher_retries
+            )
+        elif teacher_key is not None or client_key is not None:
+            raise ConnavError("--teacher-key and --client-key apply with --teacher")
+        transfer = TransferConfig(localizer=localizer or "synthetic", p_error=pe)
         runner = EpisodeRunner(Scene.load(scene))
         res = runner.run(
-            target, scenario, method, seed, student_start=start_pose, transfer=transfer
+            target,
+            scenario,
+            method,
+            seed,
+            student_start=start_pose,
+            transfer=transfer,
+            teacher=remote,
         )
-        st, tr, ep = res.student, res.trace, res.episode
-        target_own = ep.student_start.inverse().apply(runner.scene.object(target).centre[:2])
-        fig = viz.episode_figure(
-            st.grid,
-            st.occupancy.occupied,
-            st.occupancy.free,
-            st.object_map.logodds() if method != "proposed" else _logit(st.primary()),
-            np.array(tr.poses_own),
-            np.array(tr.subgoals_own).reshape(-1, 2),
-            target_own,
-            f"target {target} · {scenario} · {method} · {tr.end_reason} · "
-            f"SPL {res.metrics.spl:.2f}",
-        )
+        tr, ep = res.trace, res.episode
+        fig = episode_outcome_figure(res, runner.scene.object(target).centre[:2])
         out.mkdir(parents=True, exist_ok=True)
         viz.save_figure(fig, out / "episode.png")
         if gif:
@@ -550,11 +664,23 @@ def sweep(
     ] = None,
     resume: Annotated[bool, typer.Option(help="Skip the episodes already in --db.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar on stderr.")] = True,
+    teacher: Annotated[
+        str | None,
+        typer.Option(help="proposed: every episode asks the proxy at tcp://HOST:PORT."),
+    ] = None,
+    teacher_key: Annotated[
+        Path | None, typer.Option(help="With --teacher: its public key (CurveZMQ).")
+    ] = None,
+    client_key: Annotated[
+        Path | None, typer.Option(help="With --teacher: the students' keypair (CurveZMQ).")
+    ] = None,
 ) -> None:
     """Run a grid of episodes (scenes × scenarios × targets × seeds × methods × P^E) into a
     SQLite file, one committed row per episode; print the summary per configuration."""
+    import dataclasses
+
     from connav.eval.batch import summarise
-    from connav.eval.runner import load_rows, load_sweep_config, run_sweep
+    from connav.eval.runner import load_rows, load_sweep_config, run_sweep, validate
     from connav.eval.runner import preset as sweep_preset
 
     try:
@@ -563,6 +689,16 @@ def sweep(
         if (config is None) == (preset is None):
             raise ConnavError("give either CONFIG.yaml or --preset NAME (e.g. --preset paper)")
         cfg = load_sweep_config(config) if config is not None else sweep_preset(str(preset))
+        if teacher is not None or teacher_key is not None or client_key is not None:
+            if teacher is None:
+                raise ConnavError("--teacher-key and --client-key apply with --teacher")
+            cfg = dataclasses.replace(
+                cfg,
+                teacher=teacher,
+                teacher_key=str(teacher_key) if teacher_key is not None else cfg.teacher_key,
+                client_key=str(client_key) if client_key is not None else cfg.client_key,
+            )
+            validate(cfg)
         res = run_sweep(
             cfg,
             db,
@@ -588,13 +724,15 @@ def sweep(
 def report(
     db: Annotated[Path, typer.Option(help="SQLite results file of a sweep.")],
     out: Annotated[Path, typer.Option(help="Output folder.")],
+    pictures: Annotated[
+        bool, typer.Option(help="Re-run and draw a few episodes (two per scenario).")
+    ] = True,
 ) -> None:
     """The paper's figure, the summary table (CSV, Markdown) and an HTML page from --db."""
-    from connav.eval.report import write_report
-    from connav.eval.runner import load_meta, load_rows
+    from connav.eval.report import write_report_from_db
 
     try:
-        page = write_report(load_rows(db), out, load_meta(db))
+        page = write_report_from_db(db, out, pictures)
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(str(page))
@@ -610,13 +748,13 @@ def reproduce(
 ) -> None:
     """The paper's experiment (`sweep --preset paper`, 1,600 episodes) and its report, in OUT;
     a rerun resumes where a stopped one ended."""
-    from connav.eval.report import write_report
-    from connav.eval.runner import load_meta, load_rows, preset, run_sweep
+    from connav.eval.report import write_report_from_db
+    from connav.eval.runner import preset, run_sweep
 
     try:
         db = out / "results.sqlite"
         run_sweep(preset("paper"), db, executor, workers or None, resume=True)
-        page = write_report(load_rows(db), out, load_meta(db))
+        page = write_report_from_db(db, out)
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(str(page))
@@ -665,8 +803,8 @@ def demo(
         cam = dataclasses.replace(cfg.camera, width_px=320, height_px=240)
         for i in range(4):
             write_png(out / f"view_{i}.png", renderer.render(nav.sample_free_pose(rng), cam).rgb)
-        from connav.eval.report import write_report
-        from connav.eval.runner import SweepConfig, load_meta, load_rows, run_sweep
+        from connav.eval.report import write_report_from_db
+        from connav.eval.runner import SweepConfig, run_sweep
 
         sweep_cfg = SweepConfig(
             scenes=(str(scene_dir),),
@@ -676,7 +814,7 @@ def demo(
         )
         db = out / "results.sqlite"
         res = run_sweep(sweep_cfg, db, "process", workers or None, resume=True)
-        page = write_report(load_rows(db), out, load_meta(db))
+        page = write_report_from_db(db, out)
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(

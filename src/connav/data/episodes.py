@@ -21,13 +21,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
 
 from connav.config import WorldConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2
-from connav.world.navgrid import NavGrid, move_passes
+from connav.world.navgrid import NavGrid, move_lattice, move_passes
 from connav.world.render import Renderer
 from connav.world.scene import Scene
 from connav.world.sim import detector_fan
@@ -195,35 +193,14 @@ def lattice_steps(
     """
     lo = np.array([nav.grid.origin_x_m, nav.grid.origin_y_m])
     hi = lo + np.array([nav.grid.cols, nav.grid.rows]) * nav.grid.resolution_m
-    s = np.asarray(start_xy, dtype=np.float64)
-    i0 = np.floor((lo - s) / step_m).astype(int)
-    i1 = np.ceil((hi - s) / step_m).astype(int)
-    ii, jj = np.meshgrid(np.arange(i0[0], i1[0] + 1), np.arange(i0[1], i1[1] + 1), indexing="ij")
-    xy = s + step_m * np.stack([ii.ravel(), jj.ravel()], axis=1)
-    nx, ny = ii.shape
-    ok = nav.is_traversable(xy).reshape(nx, ny)
-    # A move is clear when points every <= 2 cm along it are traversable (the simulator's test).
-    t = np.linspace(0.0, 1.0, max(2, int(math.ceil(step_m / 0.02)) + 1))[1:-1]
-    grid_xy = xy.reshape(nx, ny, 2)
-    edges: list[tuple[np.ndarray, np.ndarray]] = []
-    for axis in (0, 1):
-        a = grid_xy[:-1, :] if axis == 0 else grid_xy[:, :-1]
-        d = np.zeros(2)
-        d[axis] = step_m
-        mids = a[..., None, :] + t[:, None] * d  # (..., T, 2)
-        clear = nav.is_traversable(mids.reshape(-1, 2)).reshape(*a.shape[:2], len(t)).all(-1)
-        both = (ok[:-1, :] & ok[1:, :]) if axis == 0 else (ok[:, :-1] & ok[:, 1:])
-        idx = np.arange(nx * ny).reshape(nx, ny)
-        src = idx[:-1, :] if axis == 0 else idx[:, :-1]
-        dst = idx[1:, :] if axis == 0 else idx[:, 1:]
-        m = clear & both
-        edges.append((src[m], dst[m]))
-    src = np.concatenate([e[0] for e in edges])
-    dst = np.concatenate([e[1] for e in edges])
-    graph = csr_matrix((np.ones(len(src)), (src, dst)), shape=(nx * ny, nx * ny))
-    start = int(np.flatnonzero((ii.ravel() == 0) & (jj.ravel() == 0))[0])
-    hops = shortest_path(graph, directed=False, unweighted=True, indices=start)
-    return xy, np.where(np.isfinite(hops), hops, -1).astype(np.int64)
+
+    def passable(points: np.ndarray) -> np.ndarray:
+        return nav.is_traversable(points.reshape(-1, 2)).reshape(points.shape[:-1])
+
+    # Moves are clear when points every <= 2 cm along them are traversable (the simulator).
+    lattice = move_lattice(start_xy, 0.0, step_m, lo, hi, passable, 0.02)
+    hops = lattice.hops
+    return lattice.xy.reshape(-1, 2), np.where(np.isfinite(hops), hops, -1).astype(np.int64)
 
 
 def lattice_distance_m(

@@ -204,8 +204,110 @@ def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
             times,
             f"reply median {int(np.median(sizes))} B (min {min(sizes)}, max {max(sizes)}) "
             f"for 20 targets; dense float32 map {dense // 1024} KB",
-        )
+        ),
+        *network_benchmarks(proxy, codes, history.rgb[:: max(1, len(history) // 20)], quick),
     ]
+
+
+NETWORK_CLIENTS = (1, 4, 16)
+
+
+def network_benchmarks(
+    proxy: object, codes: list[np.ndarray], views: np.ndarray, quick: bool
+) -> list[BenchResult]:
+    """Request latency (p50 as the median, p99 in the note) and throughput of object-map and
+    localize queries to ``proxy`` served on 127.0.0.1 (``ProxyServer`` in a thread of this
+    process), from 1, 4 and 16 concurrent students (threads of one spawned process, so the
+    students do not share the server's interpreter). Each case sends a bounded number of
+    requests (quick: 60, else 400), split between its students. The localize queries use a
+    synthetic localiser (no CNN): the transport and serving cost; a learned localiser's own
+    time comes on top."""
+    import multiprocessing as mp
+
+    from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+    from connav.transfer.messages import LocalizeQuery, ObjectMapQuery, encode
+    from connav.transfer.network import ProxyServer
+    from connav.transfer.proxy import StudentProxy, encode_image
+
+    assert isinstance(proxy, StudentProxy)
+    saved = proxy.localizer
+    fixed = proxy.history.pose(0)
+    proxy.localizer = SyntheticLocalizer(
+        PlaceClasses(proxy.history.poses), 0.0, lambda _img: fixed, np.random.default_rng(0)
+    )
+    payloads = {
+        "object-map": [encode(ObjectMapQuery(1, code=c)) for c in codes],
+        "localize": [encode(LocalizeQuery(1, encode_image(v))) for v in views],
+    }
+    total = 60 if quick else 400
+    out = []
+    ctx = mp.get_context("spawn")  # a clean child: no torch, no forked sockets
+    try:
+        with ProxyServer(proxy, "tcp://127.0.0.1:0") as server:
+            assert server.endpoint is not None
+            for kind, reqs in payloads.items():
+                for n in NETWORK_CLIENTS:
+                    per_client = max(5, total // n)
+                    parent, child = ctx.Pipe()
+                    worker = ctx.Process(
+                        target=_bench_students, args=(server.endpoint, reqs, n, per_client, child)
+                    )
+                    worker.start()
+                    if not parent.poll(600):
+                        worker.kill()
+                        raise RuntimeError("the benchmark's students did not finish in 600 s")
+                    lat_ms, wall_s, failed = parent.recv()
+                    worker.join(30)
+                    p99 = float(np.percentile(lat_ms, 99))
+                    r = _result(
+                        f"network {kind} query, {n} concurrent student(s)",
+                        lat_ms,
+                        f"p99 {p99:.2f} ms; {len(lat_ms) / wall_s:.0f} requests/s; "
+                        f"{failed} failed; loopback",
+                    )
+                    out.append(r)
+    finally:
+        proxy.localizer = saved
+    return out
+
+
+def _bench_students(
+    endpoint: str, requests: list[bytes], n: int, per_client: int, conn: object
+) -> None:
+    """``n`` students (threads), each sending ``per_client`` requests in turn; sends back the
+    latencies [ms], the wall time [s] and the count of requests without a reply."""
+    import threading
+
+    from connav.transfer.network import ZmqTransport
+
+    lat: list[float] = []
+    failed = [0]
+    lock = threading.Lock()
+    start = threading.Barrier(n + 1)
+
+    def student(i: int) -> None:
+        with ZmqTransport(endpoint, timeout_s=30.0, retries=0) as t:
+            t.request(requests[i % len(requests)])  # connected before the clock starts
+            start.wait()
+            mine = []
+            for k in range(per_client):
+                t0 = time.perf_counter()
+                reply = t.request(requests[(i + k) % len(requests)])
+                mine.append((time.perf_counter() - t0) * 1000.0)
+                if reply is None:
+                    failed[0] += 1
+            with lock:
+                lat.extend(mine)
+
+    threads = [threading.Thread(target=student, args=(i,)) for i in range(n)]
+    for th in threads:
+        th.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    conn.send((lat, wall, failed[0]))  # type: ignore[attr-defined]
 
 
 def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
@@ -232,6 +334,7 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     ]
     sim = runner.sim
     view = sim.observe()
+    assert view.rgb is not None  # observe() always renders colour
     m = runner.matcher
     sims = m.scores(runner.target_code(targets[0]), m.view_codes(view.rgb))[0]
 

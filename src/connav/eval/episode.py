@@ -29,6 +29,7 @@ from connav.transfer.localizers import (
     SyntheticLocalizer,
     learned_localizer,
 )
+from connav.transfer.network import RemoteTeacher, ZmqTransport
 from connav.transfer.proxy import StudentProxy
 from connav.transfer.transport import InProcessTransport, TeacherClient
 from connav.world.scene import Scene
@@ -83,9 +84,10 @@ class EpisodeOutcome:
     # The same for the top hypothesis alone at the first alignment (the max over five
     # hypotheses ties between their equal peaks, so its best cell is any one of them).
     first_top_error_m: float | None = None
+    teacher: str | None = None  # the remote teacher's endpoint; None in process
 
     def record(self) -> dict[str, Any]:
-        return {
+        rec: dict[str, Any] = {
             "target_id": self.episode.target_id,
             "scenario": self.episode.scenario,
             "method": self.method,
@@ -105,6 +107,11 @@ class EpisodeOutcome:
             "merged_map_error_m": _round(self.merged_map_error_m),
             "first_top_error_m": _round(self.first_top_error_m),
         }
+        if self.teacher is not None:  # only then: in-process rows keep their columns
+            errors = self.trace.transfer_errors
+            rec["teacher"] = self.teacher
+            rec["transfer_error"] = errors[0][:300] if errors else None
+        return rec
 
 
 class EpisodeRunner:
@@ -132,6 +139,48 @@ class EpisodeRunner:
             self._proxies[key] = StudentProxy(history, self.matcher, top_k=transfer.top_k)
         return self._proxies[key]
 
+    def configured_proxy(self, episode: Episode, transfer: TransferConfig) -> StudentProxy:
+        """The proxy of an episode with the localiser ``transfer`` asks for, as :meth:`run`
+        talks to it in process (a fresh synthetic localiser, its random stream seeded by the
+        episode; the learned one trained once per proxy). Serve it with
+        ``connav.transfer.network.ProxyServer`` to run the same episode over the network."""
+        proxy = self.proxy(episode, transfer)
+        if transfer.localizer == "learned":
+            # Trained on the teacher's history once per proxy (the teacher's side).
+            if not isinstance(proxy.localizer, LearnedLocalizer):
+                proxy.localizer = learned_localizer(proxy.history)
+            return proxy
+        teacher_start_inv = SE2(*episode.teacher_path[0]).inverse()
+
+        def truth(image: np.ndarray | None) -> SE2 | None:
+            # Ground truth, as the paper's synthetic localiser: the true pose of the
+            # queried view in the teacher's frame.
+            world = None if image is None else self.sim.true_pose_of_view(image)
+            return None if world is None else teacher_start_inv @ world
+
+        proxy.localizer = SyntheticLocalizer(
+            PlaceClasses(proxy.history.poses),
+            transfer.p_error,
+            truth,
+            np.random.default_rng([episode.seed, episode.target_id, 11]),
+            anchor=transfer.anchor,
+        )
+        return proxy
+
+    def episode(
+        self, target_id: int, scenario: str, seed: int, student_start: SE2 | None = None
+    ) -> Episode:
+        """The episode :meth:`run` runs (``student_start``, world frame, overrides its start)."""
+        if scenario not in SCENARIOS:
+            raise ConnavError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
+        episode = make_episode(
+            self.scene, self.sim.nav, self.sim.renderer, target_id, scenario, seed, self.config
+        )
+        if student_start is not None:
+            self.sim.nav.check_pose(student_start)
+            episode = dataclasses.replace(episode, student_start=student_start)
+        return episode
+
     def forget_teachers(self) -> None:
         """Drop the cached proxies (teacher histories, their codes and localisers): a sweep
         calls this when it moves on to the next (scenario, target), or memory grows by ~20 MB
@@ -157,47 +206,31 @@ class EpisodeRunner:
         agent: AgentConfig | None = None,
         student_start: SE2 | None = None,
         transfer: TransferConfig | None = None,
+        teacher: RemoteTeacher | None = None,
     ) -> EpisodeOutcome:
         """One episode; ``student_start`` (world frame) overrides the generated start;
-        ``transfer`` configures ``proposed`` (default ``TransferConfig()``: synthetic, P^E 0)."""
+        ``transfer`` configures ``proposed`` (default ``TransferConfig()``: synthetic, P^E 0).
+        With ``teacher``, ``proposed`` asks that remote proxy instead of building one here
+        (``transfer`` then only states, for the record, which localiser the teacher runs); a
+        teacher that stops answering leaves the student alone, ``transfer_failed`` in the
+        record."""
         if method not in METHODS:
             raise ConnavError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
         if scenario not in SCENARIOS:
             raise ConnavError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
         t0 = time.perf_counter()
-        episode = make_episode(
-            self.scene, self.sim.nav, self.sim.renderer, target_id, scenario, seed, self.config
-        )
-        if student_start is not None:
-            self.sim.nav.check_pose(student_start)
-            episode = dataclasses.replace(episode, student_start=student_start)
+        episode = self.episode(target_id, scenario, seed, student_start)
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
         rng = np.random.default_rng([seed, target_id, 7])
         client = None
+        remote: ZmqTransport | None = None
         tcfg = transfer or TransferConfig()
         if method == "proposed":
-            proxy = self.proxy(episode, tcfg)
-            teacher_start_inv = SE2(*episode.teacher_path[0]).inverse()
-
-            def truth(image: np.ndarray | None) -> SE2 | None:
-                # Ground truth, as the paper's synthetic localiser: the true pose of the
-                # queried view in the teacher's frame.
-                world = None if image is None else self.sim.true_pose_of_view(image)
-                return None if world is None else teacher_start_inv @ world
-
-            if tcfg.localizer == "learned":
-                # Trained on the teacher's history once per proxy (the teacher's side).
-                if not isinstance(proxy.localizer, LearnedLocalizer):
-                    proxy.localizer = learned_localizer(proxy.history)
+            if teacher is None:
+                client = TeacherClient(InProcessTransport(self.configured_proxy(episode, tcfg)))
             else:
-                proxy.localizer = SyntheticLocalizer(
-                    PlaceClasses(proxy.history.poses),
-                    tcfg.p_error,
-                    truth,
-                    np.random.default_rng([seed, target_id, 11]),
-                    anchor=tcfg.anchor,
-                )
-            client = TeacherClient(InProcessTransport(proxy))
+                remote = teacher.connect()
+                client = TeacherClient(remote)
             # The teacher's side (recording, structuring its history) is done before the
             # student sets out and shared by every episode on it: not the episode's time.
             t0 = time.perf_counter()
@@ -205,7 +238,11 @@ class EpisodeRunner:
             self.sim, self.target_code(target_id), self.matcher, acfg, self.config, rng, client
         )
         first = self.sim.reset(episode.student_start)
-        trace = student.run(target_id, first)
+        try:
+            trace = student.run(target_id, first)
+        finally:
+            if remote is not None:
+                remote.close()
         metrics = episode_metrics(
             self.sim.nav,
             episode.goal_cells,
@@ -243,6 +280,7 @@ class EpisodeRunner:
             t_err,
             m_err,
             f_err,
+            teacher.endpoint if method == "proposed" and teacher is not None else None,
         )
 
 

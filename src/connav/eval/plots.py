@@ -53,3 +53,30 @@ def spl_per_target_figure(
             ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     return fig
+
+
+def episode_outcome_figure(outcome: Any, target_world_xy: np.ndarray) -> Figure:
+    """The picture of one finished episode (an :class:`connav.eval.episode.EpisodeOutcome`):
+    obstacle map, path and sub-goals, and the object map the planner read (for ``proposed``
+    the merged primary channel), with the target (ground truth, ``target_world_xy`` [m],
+    drawn for the reader only)."""
+    from connav.viz import episode_figure
+
+    st, tr, ep = outcome.student, outcome.trace, outcome.episode
+    if outcome.method == "proposed":
+        p = np.clip(st.primary(), 1e-4, 1 - 1e-4)
+        values = np.log(p / (1 - p)).astype(np.float32)
+    else:
+        values = st.object_map.logodds()
+    m = outcome.metrics
+    return episode_figure(
+        st.grid,
+        st.occupancy.occupied,
+        st.occupancy.free,
+        values,
+        np.array(tr.poses_own),
+        np.array(tr.subgoals_own).reshape(-1, 2),
+        ep.student_start.inverse().apply(np.asarray(target_world_xy, dtype=float)),
+        f"target {ep.target_id} · {ep.scenario} · {outcome.method} · {tr.end_reason} · "
+        f"SPL {m.spl:.2f}",
+    )

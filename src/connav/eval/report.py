@@ -5,7 +5,9 @@ Configurations are labelled ``proposed P^E 0.2`` (synthetic localiser), ``propos
 configuration): episodes, success rate, mean SPL with a percentile-bootstrap 95 % interval
 (2,000 resamples of the episodes, seeded, so a report is reproducible byte for byte), mean
 SoftSPL, and bytes per episode (up + down, and down alone). All files are written at once
-(``summary.csv``, ``summary.md``, ``spl_per_target.png``, ``report.html``) or not at all.
+(``summary.csv``, ``summary.md``, ``spl_per_target.png``, ``episode_K.png``,
+``report.html``) or not at all. A report draws a few episodes (:func:`pick_episodes`),
+re-run from the store's config.
 """
 
 from __future__ import annotations
@@ -133,7 +135,35 @@ def summary_markdown(summary: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _html(summary: list[dict[str, Any]], png: bytes, meta: dict[str, str]) -> str:
+def pick_episodes(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The episodes a report draws, two per scenario: the target where the first
+    configuration (``proposed`` at the lowest P^E, when there) beat ``wo_merge`` by the most
+    SPL, in both configurations; without ``wo_merge``, its successes at the lowest and median
+    SPL. Ties go to the lower target id."""
+    picked: list[dict[str, Any]] = []
+    for scenario in sorted({r["scenario"] for r in rows}):
+        rs = [r for r in rows if r["scenario"] == scenario]
+        first = _label_order({config_label(r) for r in rs})[0]
+        mine = {(r["target_id"], r["seed"]): r for r in rs if config_label(r) == first}
+        base = {(r["target_id"], r["seed"]): r for r in rs if config_label(r) == "wo_merge"}
+        both = sorted(set(mine) & set(base)) if first != "wo_merge" else []
+        if both:
+            k = max(both, key=lambda k: (mine[k]["spl"] - base[k]["spl"], -k[0], -k[1]))
+            picked += [mine[k], base[k]]
+            continue
+        wins = sorted(
+            (r for r in mine.values() if r["success"]), key=lambda r: (r["spl"], r["target_id"])
+        )
+        picked += [wins[0], wins[len(wins) // 2]][: len(wins)] if wins else []
+    return picked
+
+
+def _html(
+    summary: list[dict[str, Any]],
+    png: bytes,
+    meta: dict[str, str],
+    pictures: Sequence[tuple[str, bytes]] = (),
+) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for _, h, _ in _COLUMNS)
     body = "".join(
         "<tr>"
@@ -148,6 +178,17 @@ def _html(summary: list[dict[str, Any]], png: bytes, meta: dict[str, str]) -> st
         if k in ("code_version", "created_utc", "package_version")
     )
     config = html.escape(meta.get("config", ""))
+    shots = "".join(
+        f"<figure><img alt='episode' src='data:image/png;base64,{base64.b64encode(p).decode()}'"
+        f" style='width:100%'><figcaption>{html.escape(c)}</figcaption></figure>"
+        for c, p in pictures
+    )
+    episodes = (
+        "<h2>Episodes</h2><p>Re-run from the store's config and drawn in the student's own "
+        f"frame: its obstacle map, path and sub-goals; the object map its planner read.</p>{shots}"
+        if pictures
+        else ""
+    )
     return (
         "<!DOCTYPE html><html><head><meta charset='utf-8'><title>connav report</title>"
         "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}"
@@ -159,12 +200,53 @@ def _html(summary: list[dict[str, Any]], png: bytes, meta: dict[str, str]) -> st
         f"<img alt='SPL per target' src='data:image/png;base64,{img}' style='width:100%'>"
         f"<h2>Summary</h2><table><tr>{head}</tr>{body}</table>"
         "<p>Mean SPL with a percentile-bootstrap 95 % interval over the episodes.</p>"
-        f"<h2>Provenance</h2><ul>{about}</ul><pre>{config}</pre></body></html>"
+        f"{episodes}<h2>Provenance</h2><ul>{about}</ul><pre>{config}</pre></body></html>"
     )
 
 
-def write_report(rows: list[dict[str, Any]], out_dir: str | Path, meta: dict[str, str]) -> Path:
-    """All the report's files into ``out_dir``; returns the HTML page's path."""
+def episode_pictures(rows: list[dict[str, Any]], meta: dict[str, str]) -> list[tuple[str, bytes]]:
+    """``(caption, PNG)`` of each episode of :func:`pick_episodes`, re-run from the store's
+    config (episodes are deterministic: the caption says whether the metrics came out as
+    stored — they differ when the code changed since the sweep)."""
+    import yaml
+
+    from connav.eval.plots import episode_outcome_figure
+    from connav.eval.runner import Task, episode_worker, resolve, sweep_from_dict
+    from connav.viz import figure_png
+
+    picked = pick_episodes(rows)
+    if not picked:
+        return []
+    cfg = sweep_from_dict(yaml.safe_load(meta["config"]))
+    plans, _ = resolve(cfg)
+    worker = episode_worker(cfg, {p.key: p.scene for p in plans})
+    out = []
+    for r in picked:
+        task = Task(
+            r["scene"], r["scenario"], r["target_id"], r["seed"], r["method"], r["p_e"],
+            r["localizer"],
+        )  # fmt: skip
+        outcome = worker.outcome(task)
+        again = outcome.record()
+        same = all(again[k] == r[k] for k in ("success", "spl", "steps", "end_reason"))
+        caption = (
+            f"{r['scenario']} · target {r['target_id']} · {config_label(r)}: SPL "
+            f"{r['spl']:.2f}, {r['steps']} actions, {r['end_reason']}"
+            + ("" if same else f" (the re-run gave SPL {again['spl']:.2f}: code changed?)")
+        )
+        centre = worker.runner(r["scene"]).scene.object(r["target_id"]).centre[:2]
+        out.append((caption, figure_png(episode_outcome_figure(outcome, centre))))
+    return out
+
+
+def write_report(
+    rows: list[dict[str, Any]],
+    out_dir: str | Path,
+    meta: dict[str, str],
+    pictures: Sequence[tuple[str, bytes]] = (),
+) -> Path:
+    """All the report's files into ``out_dir`` (``pictures``: ``(caption, PNG)`` of a few
+    episodes, also written as ``episode_K.png``); returns the HTML page's path."""
     from connav.eval.plots import spl_per_target_figure
     from connav.viz import figure_png
 
@@ -180,7 +262,17 @@ def write_report(rows: list[dict[str, Any]], out_dir: str | Path, meta: dict[str
             out / "summary.csv": summary_csv(summary).encode(),
             out / "summary.md": summary_markdown(summary).encode(),
             out / "spl_per_target.png": png,
-            page: _html(summary, png, meta).encode(),
+            **{out / f"episode_{k}.png": p for k, (_, p) in enumerate(pictures)},
+            page: _html(summary, png, meta, pictures).encode(),
         }
     )
     return page
+
+
+def write_report_from_db(db: str | Path, out_dir: str | Path, pictures: bool = True) -> Path:
+    """:func:`write_report` of a results database, with its episode pictures (re-run)."""
+    from connav.eval.runner import load_meta, load_rows
+
+    rows, meta = load_rows(db), load_meta(db)
+    shots = episode_pictures(rows, meta) if pictures else []
+    return write_report(rows, out_dir, meta, shots)

@@ -44,6 +44,11 @@ Decisions:
   ``resume`` its stored config must equal this one (else refused, naming the first field
   that differs) and the tasks whose key is there are skipped. A database without episodes
   (new, or killed before its first) is (re)initialised with this config either way.
+* **A remote teacher.** With ``teacher`` (``tcp://HOST:PORT`` of ``connav proxy serve``,
+  with ``teacher_key`` and ``client_key`` for CurveZMQ) every ``proposed`` episode asks that
+  proxy instead of one built from the episode's own teacher drive; such a proxy runs its
+  learned localiser, so ``localizer`` must be ``learned``. Its rows carry ``teacher`` and
+  ``transfer_error`` (in ``extra``). See ``docs/network.md``.
 * **Validation first.** Every field is checked, the scenes are loaded and the targets
   resolved, and the database's rule is applied, before anything is written: a refused
   config leaves no database, no scene cache, and runs no episode.
@@ -77,6 +82,7 @@ from connav.data.episodes import SCENARIOS
 from connav.errors import ConnavError
 from connav.eval.episode import LOCALIZERS, METHODS, TransferConfig
 from connav.transfer.localizers import ANCHORS
+from connav.transfer.network import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, RemoteTeacher
 from connav.world.scene import Scene
 
 EXECUTORS = ("serial", "process", "ray")
@@ -99,7 +105,10 @@ class SweepConfig:
     ``p_errors`` apply to ``proposed`` with the ``synthetic`` localiser only; ``anchor`` is
     that localiser's pose of a right answer. ``agent`` overrides the student's settings
     (e.g. ``max_steps``); its ``method`` comes from ``methods`` and may not be set.
-    ``teacher_camera_px``: the side of the teacher's views [px].
+    ``teacher_camera_px``: the side of the teacher's views [px]. ``teacher``: a remote proxy
+    (``tcp://HOST:PORT``) that every ``proposed`` episode asks instead, with its CurveZMQ
+    keys (``teacher_key``: its public ``NAME.key``; ``client_key``: the students'
+    ``NAME.key_secret``) and the student's wait for one reply and retries.
     """
 
     scenes: tuple[str, ...] = ("house:0",)
@@ -113,6 +122,11 @@ class SweepConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     teacher_camera_px: int = 224
     scene_cache: str = "out/scenes"
+    teacher: str | None = None
+    teacher_key: str | None = None
+    client_key: str | None = None
+    teacher_timeout_s: float = DEFAULT_TIMEOUT_S
+    teacher_retries: int = DEFAULT_RETRIES
 
 
 def preset(name: str) -> SweepConfig:
@@ -259,6 +273,32 @@ def validate(cfg: SweepConfig) -> None:
         raise _field_error("teacher_camera_px", f"must be >= 32, got {cfg.teacher_camera_px}")
     if not cfg.scene_cache:
         raise _field_error("scene_cache", "is an empty string")
+    remote_teacher(cfg)
+
+
+def remote_teacher(cfg: SweepConfig) -> RemoteTeacher | None:
+    """The sweep's remote teacher, checked (endpoint, key files), or None."""
+    if cfg.teacher is None:
+        for name in ("teacher_key", "client_key"):
+            if getattr(cfg, name) is not None:
+                raise _field_error(name, "applies with 'teacher'")
+        return None
+    if "proposed" in cfg.methods and cfg.localizer != "learned":
+        raise _field_error(
+            "teacher", "a remote teacher runs its own (learned) localiser: set localizer: learned"
+        )
+    if not (math.isfinite(cfg.teacher_timeout_s) and cfg.teacher_timeout_s > 0):
+        raise _field_error("teacher_timeout_s", f"must be > 0, got {cfg.teacher_timeout_s}")
+    if cfg.teacher_retries < 0:
+        raise _field_error("teacher_retries", f"must be >= 0, got {cfg.teacher_retries}")
+    return RemoteTeacher.from_options(
+        cfg.teacher,
+        cfg.teacher_key,
+        cfg.client_key,
+        cfg.teacher_timeout_s,
+        cfg.teacher_retries,
+        names=("config field 'teacher'", "config field 'teacher_key'", "config field 'client_key'"),
+    )
 
 
 # --------------------------------------------------------------------------- grid
@@ -702,10 +742,11 @@ class _Settings:
     agent: AgentConfig
     anchor: str
     teacher_camera_px: int
+    teacher: RemoteTeacher | None = None
 
 
 def _settings(cfg: SweepConfig) -> _Settings:
-    return _Settings(cfg.agent, cfg.anchor, cfg.teacher_camera_px)
+    return _Settings(cfg.agent, cfg.anchor, cfg.teacher_camera_px, remote_teacher(cfg))
 
 
 class _Worker:
@@ -718,7 +759,8 @@ class _Worker:
         self.runners: dict[str, Any] = {}
         self.group: tuple[str, str, int, int] | None = None
 
-    def _runner(self, key: str) -> Any:
+    def runner(self, key: str) -> Any:
+        """The :class:`~connav.eval.episode.EpisodeRunner` of scene ``key``."""
         from connav.eval.episode import EpisodeRunner
 
         if key not in self.runners:
@@ -735,12 +777,17 @@ class _Worker:
         return self.runners[key]
 
     def run(self, task: Task) -> dict[str, Any]:
+        row: dict[str, Any] = self.outcome(task).record()
+        return row
+
+    def outcome(self, task: Task) -> Any:
+        """The :class:`~connav.eval.episode.EpisodeOutcome` of one task."""
         group = _group_of(task)
         if self.group is not None and group != self.group and self.group[0] in self.runners:
             # The previous group's teacher side is not needed again (groups are contiguous).
             self.runners[self.group[0]].forget_teachers()
         self.group = group
-        runner = self._runner(task.scene)
+        runner = self.runner(task.scene)
         transfer = None
         if task.localizer is not None:
             transfer = TransferConfig(
@@ -749,16 +796,21 @@ class _Worker:
                 anchor=self.settings.anchor,
                 teacher_camera_px=self.settings.teacher_camera_px,
             )
-        out = runner.run(
+        return runner.run(
             task.target,
             task.scenario,
             task.method,
             task.seed,
             agent=self.settings.agent,
             transfer=transfer,
+            teacher=self.settings.teacher,
         )
-        row: dict[str, Any] = out.record()
-        return row
+
+
+def episode_worker(cfg: SweepConfig, scenes: dict[str, Any]) -> _Worker:
+    """A worker that runs the tasks of ``cfg`` in this process (``scenes``: key → Scene or
+    folder), e.g. to re-run an episode of a store for its picture."""
+    return _Worker(scenes, _settings(cfg))
 
 
 @contextmanager

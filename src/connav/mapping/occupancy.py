@@ -21,7 +21,8 @@ One update (:meth:`OccupancyMap.update`):
    segment, the floor point's own cell included; a ray to a point above the band (a ceiling,
    a high shelf) is clipped where it rises through ``obstacle_max_z_m``. A cell that is both
    hit and crossed in one update counts as a hit only. Segments are sampled every
-   ``<= resolution / 2``, so a cell that a ray merely clips at a corner may be left out.
+   ``<= ray_sample_cells`` (default one cell), so a cell that a ray merely clips at a corner
+   may be left out.
 4. Log-odds are clamped to ``±clamp_logodds`` so that the map can still change its mind.
 
 Cells outside the grid are ignored. Pixels without a valid return mark nothing: the map never
@@ -64,6 +65,10 @@ class OccupancyConfig:
     pixel_stride: int = 2  # use every n-th row and column of the depth image
     obstacle_min_z_m: float = 0.05  # returns at or below this height are floor
     obstacle_max_z_m: float = 1.0  # returns above this height do not block the robot
+    # Free-space samples along each ray, every this many cells: 1 cell leaves out ~0.5 % of
+    # the free cells that 0.5 finds (clipped corners; a neighbouring ray usually has them)
+    # for 2/3 of the time of an update (measured, docs/navigation.md).
+    ray_sample_cells: float = 1.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -75,6 +80,7 @@ class OccupancyConfig:
             "max_range_m",
             "obstacle_min_z_m",
             "obstacle_max_z_m",
+            "ray_sample_cells",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -94,6 +100,10 @@ class OccupancyConfig:
                 "OccupancyConfig needs -clamp_logodds <= free_below < 0 < occupied_above "
                 f"< clamp_logodds, got {self.free_below}, {self.occupied_above}, "
                 f"{self.clamp_logodds}"
+            )
+        if not 0 < self.ray_sample_cells <= 1:
+            raise ValueError(
+                f"OccupancyConfig.ray_sample_cells must be in (0, 1], got {self.ray_sample_cells}"
             )
         if self.max_range_m <= 0:
             raise ValueError(f"OccupancyConfig.max_range_m must be > 0, got {self.max_range_m}")
@@ -181,9 +191,10 @@ class OccupancyMap:
         keep = t_hi >= t_lo
         t_lo, span, du, dv = t_lo[keep], (t_hi - t_lo)[keep], du[keep], dv[keep]
         if len(t_lo):
-            # Each ray is sampled every <= half a cell, from its own length: rays to the
-            # nearby floor need far fewer samples than the longest one (flattened, ragged).
-            n = np.maximum(2, np.ceil(np.hypot(du, dv) * span / 0.5).astype(np.int64) + 1)
+            # Each ray is sampled every <= ray_sample_cells, from its own length: rays to
+            # the nearby floor need far fewer samples than the longest one (flattened, ragged).
+            length = np.hypot(du, dv) * span / cfg.ray_sample_cells
+            n = np.maximum(2, np.ceil(length).astype(np.int64) + 1)
             ray = np.repeat(np.arange(len(n)), n)
             k = np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
             t = t_lo[ray] + k / (n[ray] - 1) * span[ray]
@@ -275,12 +286,13 @@ class OccupancyMap:
         n = disk.shape[0] // 2
         free = self.free
         out = np.zeros(self.grid.shape, dtype=bool)
-        rows, cols = np.nonzero(free)
+        # The bounding box of the free cells (reductions along each axis: no index arrays).
+        rows, cols = np.flatnonzero(free.any(axis=1)), np.flatnonzero(free.any(axis=0))
         if len(rows) == 0:
             return out
         # Only the window around the free cells can be traversable: dilate just there.
-        r0, r1 = max(0, rows.min() - n), min(self.grid.rows, rows.max() + n + 1)
-        c0, c1 = max(0, cols.min() - n), min(self.grid.cols, cols.max() + n + 1)
+        r0, r1 = max(0, rows[0] - n), min(self.grid.rows, rows[-1] + n + 1)
+        c0, c1 = max(0, cols[0] - n), min(self.grid.cols, cols[-1] + n + 1)
         occ = self.occupied[r0:r1, c0:c1]
         near = ndimage.binary_dilation(occ, structure=disk, border_value=0)
         out[r0:r1, c0:c1] = free[r0:r1, c0:c1] & ~near

@@ -23,11 +23,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
 
 from connav.geometry import SE2, GridSpec, wrap_angle
 from connav.planning.paths import GridPaths
+from connav.world.navgrid import move_lattice
 
 # Move name → unit direction in the robot's frame (x forward, y left).
 MOVES = {"forward": (1.0, 0.0), "left": (0.0, 1.0), "backward": (-1.0, 0.0), "right": (0.0, -1.0)}
@@ -122,21 +121,9 @@ class LocalPlanner:
             return None
         lo = np.minimum(g.cell_to_world(np.array([[rows.min(), cols.min()]]))[0], pose.xy)
         hi = np.maximum(g.cell_to_world(np.array([[rows.max(), cols.max()]]))[0], pose.xy)
-        # The lattice axes: the robot's heading and its left.
-        c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
-        u, v = np.array([c, s]), np.array([-s, c])
-        corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
-        rel = corners - pose.xy
-        a = rel @ u / self.step_m
-        b = rel @ v / self.step_m
-        ia = np.arange(math.floor(a.min()) - 1, math.ceil(a.max()) + 2)
-        ib = np.arange(math.floor(b.min()) - 1, math.ceil(b.max()) + 2)
-        na, nb = len(ia), len(ib)
-        grid_a, grid_b = np.meshgrid(ia, ib, indexing="ij")
-        xy = pose.xy + self.step_m * (grid_a[..., None] * u + grid_b[..., None] * v)  # (na, nb, 2)
         own = g.world_to_cell(pose.xy[None])[0]
 
-        def free(points: np.ndarray) -> np.ndarray:
+        def passable(points: np.ndarray) -> np.ndarray:
             cells = g.world_to_cell(points.reshape(-1, 2))
             ok = g.in_bounds(cells)
             out = np.zeros(len(cells), dtype=bool)
@@ -144,39 +131,13 @@ class LocalPlanner:
             out |= np.all(cells == own, axis=1)  # the robot may leave its own cell
             return out.reshape(points.shape[:-1])
 
-        node_ok = free(xy)
-        k = max(2, int(math.ceil(self.step_m / (g.resolution_m / 2))) + 1)
-        t = np.linspace(0.0, 1.0, k)[1:-1]
-        idx = np.arange(na * nb).reshape(na, nb)
-        src_parts, dst_parts = [], []
-        for axis, d in ((0, u), (1, v)):
-            start = xy[:-1, :] if axis == 0 else xy[:, :-1]
-            mids = start[..., None, :] + (t[:, None] * self.step_m) * d
-            clear = free(mids).all(axis=-1)
-            ends = (
-                (node_ok[:-1, :] & node_ok[1:, :])
-                if axis == 0
-                else (node_ok[:, :-1] & node_ok[:, 1:])
-            )
-            keep = clear & ends
-            src = idx[:-1, :] if axis == 0 else idx[:, :-1]
-            dst = idx[1:, :] if axis == 0 else idx[:, 1:]
-            src_parts.append(src[keep])
-            dst_parts.append(dst[keep])
-        src_all = np.concatenate(src_parts)
-        dst_all = np.concatenate(dst_parts)
-        graph = csr_matrix((np.ones(len(src_all)), (src_all, dst_all)), shape=(na * nb, na * nb))
-        here = int(idx[int(np.flatnonzero(ia == 0)[0]), int(np.flatnonzero(ib == 0)[0])])
-        hops, pred = shortest_path(
-            graph, directed=False, unweighted=True, indices=here, return_predecessors=True
+        # The lattice axes: the robot's heading and its left; moves sampled every half cell.
+        lattice = move_lattice(
+            pose.xy, pose.yaw_rad, self.step_m, lo, hi, passable, g.resolution_m / 2, margin=1
         )
-        near = np.hypot(*(xy.reshape(-1, 2) - goal_xy).T) <= self.reach_m
-        cand = np.flatnonzero(near & np.isfinite(hops))
+        near = np.hypot(*(lattice.xy.reshape(-1, 2) - goal_xy).T) <= self.reach_m
+        cand = np.flatnonzero(near & np.isfinite(lattice.hops))
         if len(cand) == 0:
             return None
-        node = int(cand[np.argmin(hops[cand])])
-        while pred[node] != here:
-            node = int(pred[node])
-        da = int(grid_a.ravel()[node])
-        db = int(grid_b.ravel()[node])
-        return {(1, 0): "forward", (-1, 0): "backward", (0, 1): "left", (0, -1): "right"}[(da, db)]
+        move = lattice.first_move(int(cand[np.argmin(lattice.hops[cand])]))
+        return {(1, 0): "forward", (-1, 0): "backward", (0, 1): "left", (0, -1): "right"}[move]

@@ -1,8 +1,9 @@
 """How the student reaches a proxy: request bytes → reply bytes, every byte counted.
 
-:class:`InProcessTransport` calls the proxy directly; the network transport (ZeroMQ) carries
-the very same bytes. :class:`TeacherClient` is the student's side: it encodes queries, decodes
-replies, and reports a failed transfer as ``None`` (the student then goes on alone).
+:class:`InProcessTransport` calls the proxy directly; the network transport
+(:class:`connav.transfer.network.ZmqTransport`, ZeroMQ) carries the very same bytes.
+:class:`TeacherClient` is the student's side: it encodes queries, decodes replies, and reports
+a failed transfer as ``None`` (the student then goes on alone).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class TeacherClient:
     def _ask(self, msg: ObjectMapQuery | LocalizeQuery) -> object | None:
         reply = self.transport.request(encode(msg))
         if reply is None:
-            self.errors.append("no reply")
+            why = getattr(self.transport, "error", None)  # a network transport says why
+            self.errors.append(f"no reply: {why}" if why else "no reply")
             return None
         try:
             out = decode(reply)

@@ -18,6 +18,7 @@ none cutting a corner), within 2.75 % of the Euclidean length in open space
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -290,3 +291,76 @@ class NavGrid:
         for oid in seen:
             visible[index[oid]] = True
         return visible
+
+
+@dataclass(frozen=True)
+class MoveLattice:
+    """Where a robot's own straight moves take it: the nodes ``origin + step_m · (i·u + j·v)``
+    (``u`` its heading, ``v`` its left) over a box, an edge between neighbours whose move is
+    clear, and the fewest moves from the origin (node ``i = j = 0``) to every node."""
+
+    xy: np.ndarray  # (na, nb, 2) node positions [m]
+    i: np.ndarray  # (na,) move counts along u
+    j: np.ndarray  # (nb,) move counts along v
+    hops: np.ndarray  # (na * nb,) fewest moves from the origin, inf where unreachable
+    pred: np.ndarray  # (na * nb,) the node before each on one such path (scipy's convention)
+
+    @property
+    def origin(self) -> int:
+        return int(np.flatnonzero(self.i == 0)[0] * len(self.j) + np.flatnonzero(self.j == 0)[0])
+
+    def first_move(self, node: int) -> tuple[int, int]:
+        """The first move ``(di, dj)`` of the path from the origin to ``node`` (reachable,
+        not the origin)."""
+        while self.pred[node] != self.origin:
+            node = int(self.pred[node])
+        na, nb = len(self.i), len(self.j)
+        a, b = np.unravel_index(node, (na, nb))
+        return int(self.i[a]), int(self.j[b])
+
+
+def move_lattice(
+    origin_xy: np.ndarray,
+    yaw_rad: float,
+    step_m: float,
+    lo_xy: np.ndarray,
+    hi_xy: np.ndarray,
+    passable: Callable[[np.ndarray], np.ndarray],
+    sample_m: float,
+    margin: int = 0,
+) -> MoveLattice:
+    """Breadth-first search over the move lattice that covers the box ``[lo_xy, hi_xy]`` (plus
+    ``margin`` nodes a side). ``passable(points (..., 2)) -> bool (...)`` says where the robot
+    may stand; a move is clear when both its ends and points every ``<= sample_m`` along it
+    are passable (the simulator checks a move so)."""
+    s = np.asarray(origin_xy, dtype=np.float64)
+    c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
+    u, v = np.array([c, sn]), np.array([-sn, c])
+    lo, hi = np.asarray(lo_xy, dtype=np.float64), np.asarray(hi_xy, dtype=np.float64)
+    rel = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]]) - s
+    a, b = rel @ u / step_m, rel @ v / step_m
+    ia = np.arange(math.floor(a.min()) - margin, math.ceil(a.max()) + margin + 1)
+    ib = np.arange(math.floor(b.min()) - margin, math.ceil(b.max()) + margin + 1)
+    na, nb = len(ia), len(ib)
+    grid_a, grid_b = np.meshgrid(ia, ib, indexing="ij")
+    xy = s + step_m * (grid_a[..., None] * u + grid_b[..., None] * v)  # (na, nb, 2)
+    node_ok = passable(xy)
+    t = np.linspace(0.0, 1.0, max(2, int(math.ceil(step_m / sample_m)) + 1))[1:-1]
+    idx = np.arange(na * nb).reshape(na, nb)
+    src_parts, dst_parts = [], []
+    for axis, d in ((0, u), (1, v)):
+        start = xy[:-1, :] if axis == 0 else xy[:, :-1]
+        clear = passable(start[..., None, :] + (t[:, None] * step_m) * d).all(axis=-1)
+        ends = (
+            (node_ok[:-1, :] & node_ok[1:, :]) if axis == 0 else (node_ok[:, :-1] & node_ok[:, 1:])
+        )
+        keep = clear & ends
+        src_parts.append((idx[:-1, :] if axis == 0 else idx[:, :-1])[keep])
+        dst_parts.append((idx[1:, :] if axis == 0 else idx[:, 1:])[keep])
+    src, dst = np.concatenate(src_parts), np.concatenate(dst_parts)
+    graph = sparse.csr_matrix((np.ones(len(src)), (src, dst)), shape=(na * nb, na * nb))
+    here = int(np.flatnonzero(ia == 0)[0] * nb + np.flatnonzero(ib == 0)[0])
+    hops, pred = csgraph.shortest_path(
+        graph, directed=False, unweighted=True, indices=here, return_predecessors=True
+    )
+    return MoveLattice(xy, ia, ib, hops, pred)

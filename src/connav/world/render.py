@@ -166,6 +166,7 @@ class Renderer:
         self._embree = rtcore_scene.EmbreeScene()
         TriangleMesh(self._embree, self.triangles)
         self._ray_cache: dict[tuple[int, int, float], np.ndarray] = {}
+        self._depth_rays: dict[tuple[int, int, float, int], tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def n_faces(self) -> int:
@@ -252,13 +253,7 @@ class Renderer:
         hfov_deg: float,
     ) -> tuple[np.ndarray, np.ndarray]:
         local = self._local_rays(width_px, height_px, hfov_deg)
-        cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-        cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
-        # Camera frame (x forward, y left, z up) pitched about y, then yawed about z.
-        rot_pitch = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
-        rot_yaw = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        rot = (rot_yaw @ rot_pitch).astype(np.float32)
-        dirs = local @ rot.T
+        dirs = local @ _camera_rotation(yaw_rad, pitch_rad).T
         origins = np.broadcast_to(np.asarray(eye, dtype=np.float32), dirs.shape)
         return origins, dirs
 
@@ -274,6 +269,28 @@ class Renderer:
             camera.hfov_deg,
             hide_object=hide_object,
         )
+
+    def depth(self, pose_world: SE2, camera: CameraConfig, stride: int = 1) -> np.ndarray:
+        """The z-depth of :meth:`render` ``(H, W)`` float32 [m] (0 = no return) without its
+        colours, cast only through every ``stride``-th row and column of pixels (from the
+        first); the other pixels are NaN (not measured). A consumer that reads only those
+        pixels (the obstacle map) gets the full render's values for ~1/stride² of the rays."""
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+        w, h = camera.width_px, camera.height_px
+        key = (w, h, float(camera.hfov_deg), stride)
+        sub = self._depth_rays.get(key)
+        if sub is None:
+            idx = (np.arange(0, h, stride)[:, None] * w + np.arange(0, w, stride)).ravel()
+            sub = (idx, self._local_rays(w, h, camera.hfov_deg)[idx])
+            self._depth_rays[key] = sub
+        idx, local = sub
+        dirs = local @ _camera_rotation(pose_world.yaw_rad, math.radians(camera.pitch_deg)).T
+        eye = np.array([pose_world.x_m, pose_world.y_m, camera.height_m], dtype=np.float32)
+        hits = self.cast(np.broadcast_to(eye, dirs.shape), dirs)
+        out = np.full(h * w, np.nan, dtype=np.float32)
+        out[idx] = np.where(hits.hit, hits.distance_m * local[:, 0], 0.0)
+        return out.reshape(h, w)
 
     def render_look(
         self,
@@ -306,6 +323,16 @@ class Renderer:
             depth_m=z.reshape(height_px, width_px),
             object_id=obj.astype(np.int32).reshape(height_px, width_px),
         )
+
+
+def _camera_rotation(yaw_rad: float, pitch_rad: float) -> np.ndarray:
+    """float32 rotation camera frame (x forward, y left, z up) → world: pitched about y,
+    then yawed about z."""
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    rot_pitch = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
+    rot_yaw = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    return (rot_yaw @ rot_pitch).astype(np.float32)
 
 
 def topdown(renderer: Renderer, grid: GridSpec, eye_z_m: float) -> np.ndarray:

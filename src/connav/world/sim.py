@@ -11,6 +11,9 @@
   ``collided``.
 * **Observation** (:class:`Observation`): RGB ``(H, W, 3)`` uint8, depth ``(H, W)`` float32
   z-depth [m] (0 = no return), and the pose in the robot's own frame (its start pose).
+  ``step(action, rgb=False, depth_stride=s)`` observes depth only, through every ``s``-th
+  row and column (the other pixels NaN): what an obstacle map needs, at a fraction of the
+  rays. A backend may always return full observations.
 * **Detection** (:meth:`IndoorSim.target_detected`): the paper's ideal detector — some ray of
   a fan over the detector's horizontal FOV (40°) and the camera's vertical FOV hits the target
   no farther than ``range_m`` (1.6 m, horizontal distance).
@@ -46,8 +49,8 @@ _TRANSLATIONS = {
 
 @dataclass(frozen=True)
 class Observation:
-    rgb: np.ndarray  # (H, W, 3) uint8
-    depth_m: np.ndarray  # (H, W) float32
+    rgb: np.ndarray | None  # (H, W, 3) uint8; None when only depth was asked for
+    depth_m: np.ndarray  # (H, W) float32; NaN at pixels not measured (depth_stride)
     pose: SE2  # in the robot's own frame (its start pose)
     collided: bool = False
 
@@ -60,8 +63,9 @@ class Simulator(abc.ABC):
         """Place the robot; its own frame is anchored here."""
 
     @abc.abstractmethod
-    def step(self, action: str) -> Observation:
-        """Apply one action of :data:`ACTIONS` and observe."""
+    def step(self, action: str, *, rgb: bool = True, depth_stride: int = 1) -> Observation:
+        """Apply one action of :data:`ACTIONS` and observe (depth only, every
+        ``depth_stride``-th row and column, when ``rgb`` is False)."""
 
     @abc.abstractmethod
     def observe(self) -> Observation:
@@ -92,6 +96,7 @@ class IndoorSim(Simulator):
         # Ground truth of the latest rendered views, for evaluation devices only.
         self.keep_recent = 16
         self.recent_views: list[tuple[np.ndarray, SE2]] = []
+        self._footprints: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ ground truth
     def true_pose_world(self) -> SE2:
@@ -106,27 +111,33 @@ class IndoorSim(Simulator):
         self._start_world = start_world
         return self.observe()
 
-    def step(self, action: str) -> Observation:
+    def step(self, action: str, *, rgb: bool = True, depth_stride: int = 1) -> Observation:
         pose = self.true_pose_world()
         robot = self.config.robot
         if action in _TRANSLATIONS:
             fx, fy = _TRANSLATIONS[action]
             moved = pose @ SE2(fx * robot.step_m, fy * robot.step_m, 0.0)
             if not self.nav.segment_clear(pose.xy, moved.xy):
-                return self._observation(collided=True)
+                return self._observation(True, rgb, depth_stride)
             self._pose_world = moved
         elif action in ("turn_left", "turn_right"):
             sign = 1.0 if action == "turn_left" else -1.0
             self._pose_world = pose @ SE2(0.0, 0.0, sign * math.radians(robot.turn_deg))
         else:
             raise ConnavError(f"unknown action {action!r} (known: {', '.join(ACTIONS)})")
-        return self._observation(collided=False)
+        return self._observation(False, rgb, depth_stride)
 
     def observe(self) -> Observation:
-        return self._observation(collided=False)
+        return self._observation(False, True, 1)
 
     def target_detected(self, target_id: int) -> bool:
         pose = self.true_pose_world()
+        # A hit on the target lies on one of its faces: when their footprint is out of range,
+        # no ray can fire the detector (most steps), and the fan need not be cast.
+        lo, hi = self._footprint(target_id)
+        gap = np.maximum(np.maximum(lo - pose.xy, pose.xy - hi), 0.0)
+        if float(np.hypot(*gap)) > self.config.detector.range_m + 1e-3:
+            return False
         cam = self.config.camera
         eye = np.array([pose.x_m, pose.y_m, cam.height_m], dtype=np.float32)
         c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
@@ -138,11 +149,28 @@ class IndoorSim(Simulator):
         return bool(np.any((obj == target_id) & (horizontal <= self.config.detector.range_m)))
 
     # ------------------------------------------------------------------ helpers
+    def _footprint(self, object_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """The xy box [m] of the object's faces (world frame; empty object: an inverted box)."""
+        box = self._footprints.get(object_id)
+        if box is None:
+            tri = self.renderer.triangles[self.renderer.face_object == object_id]
+            xy = tri[..., :2].reshape(-1, 2).astype(np.float64)
+            box = (
+                (xy.min(axis=0), xy.max(axis=0))
+                if len(xy)
+                else (np.full(2, np.inf), np.full(2, -np.inf))
+            )
+            self._footprints[object_id] = box
+        return box
+
     def pose_in_own_frame(self) -> SE2:
         assert self._start_world is not None
         return self._start_world.inverse() @ self.true_pose_world()
 
-    def _observation(self, collided: bool) -> Observation:
+    def _observation(self, collided: bool, rgb: bool, depth_stride: int) -> Observation:
+        if not rgb:
+            depth = self.renderer.depth(self.true_pose_world(), self.config.camera, depth_stride)
+            return Observation(None, depth, self.pose_in_own_frame(), collided)
         view = self.renderer.render(self.true_pose_world(), self.config.camera)
         obs = Observation(view.rgb, view.depth_m, self.pose_in_own_frame(), collided)
         self.recent_views.append((view.rgb, self.true_pose_world()))
