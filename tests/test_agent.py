@@ -60,6 +60,38 @@ def test_object_map_views(runner: EpisodeRunner) -> None:
         runner.run(target, "start", "wo_merge", 0, AgentConfig(object_map_views="some"))
 
 
+def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-untyped-def]
+    """With the runner's view-code cache (one torch thread, as a sweep's workers run) an
+    episode gives the record it gives without; run again, every view's code is a hit."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cached = EpisodeRunner(house.scene, house.config, view_cache=True)
+        plain = EpisodeRunner(house.scene, house.config)
+        target = house.scene.targets[4].id
+        cfg = AgentConfig(max_steps=50)
+        records = [r.run(target, "start", "wo_merge", 1, cfg).record() for r in (cached, plain)]
+        calls: list[int] = []
+        codes = cached.matcher.view_codes
+
+        def counting(images: np.ndarray) -> np.ndarray:
+            calls.append(len(images))
+            return codes(images)
+
+        cached.matcher.view_codes = counting  # type: ignore[method-assign]
+        records.append(cached.run(target, "start", "wo_merge", 1, cfg).record())
+    finally:
+        torch.set_num_threads(before)
+    for r in records:
+        r.pop("wall_s")
+    assert records[0] == records[1] == records[2]
+    assert calls == []  # the second run computed no code at all
+    cached.forget_teachers()
+    assert cached._view_codes == {}
+
+
 def test_metrics_are_consistent_with_the_trace(runner: EpisodeRunner) -> None:
     target = runner.scene.targets[2].id
     res = runner.run(target, "start_goal", "wo_merge", 0, AgentConfig(max_steps=200))

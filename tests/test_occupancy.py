@@ -295,6 +295,23 @@ def test_traversable_inflates_occupied_cells_like_the_navgrid() -> None:
         m.traversable(-0.1)
 
 
+def test_traversable_matches_a_distance_transform_on_random_maps() -> None:
+    """An independent route: free cells whose distance to the nearest occupied cell exceeds
+    radius + half a cell (cell units), on random maps with all three classes."""
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        rows, cols = int(rng.integers(3, 60)), int(rng.integers(3, 60))
+        m = OccupancyMap(GridSpec(0.0, 0.0, RES, rows, cols), COLUMN)
+        m.logodds[:] = rng.choice([-1.0, 0.0, 1.0], size=(rows, cols), p=[0.8, 0.15, 0.05])
+        radius_m = float(rng.uniform(0.0, 0.4))
+        if m.occupied.any():
+            dist = ndimage.distance_transform_edt(~m.occupied)
+        else:
+            dist = np.full((rows, cols), np.inf)
+        expect = m.free & (dist > radius_m / RES + 0.5)
+        np.testing.assert_array_equal(m.traversable(radius_m), expect)
+
+
 # ---------------------------------------------------------------- map_server export
 
 

@@ -22,6 +22,7 @@ simulator's ground truth stays in the simulator.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 
@@ -87,7 +88,11 @@ class Student:
         world: WorldConfig,
         rng: np.random.Generator,
         teacher: TeacherClient | None = None,
+        code_cache: dict[bytes, np.ndarray] | None = None,
     ) -> None:
+        """``code_cache``: the CNN's codes of views already seen, by a hash of their pixels,
+        shared with other students of the same house (exact with one torch thread: a view's
+        code does not depend on the batch it is computed in, tested)."""
         if config.method not in _PLANNER_OF:
             raise ConnavError(f"unknown method {config.method!r} (known: {', '.join(METHODS)})")
         if config.object_map_views not in OBJECT_MAP_VIEWS:
@@ -123,6 +128,7 @@ class Student:
         # between two planning steps go through the CNN in one batch (≈ 3× cheaper per view).
         self._pending: list[tuple[np.ndarray, Observation]] = []  # (its RGB, the view)
         self.teacher = teacher if config.method == "proposed" else None
+        self.code_cache = code_cache
         self.teacher_map: SparseMap | None = None
         self.teacher_aligned: list[np.ndarray] = []
         # The top hypothesis' aligned map at the first alignment (kept for the figures).
@@ -169,11 +175,22 @@ class Student:
         """Put the pending views into the object map (one CNN batch)."""
         if not self._pending:
             return
-        codes = self.matcher.view_codes(np.stack([rgb for rgb, _ in self._pending]))
+        codes = self._view_codes([rgb for rgb, _ in self._pending])
         sims = self.matcher.scores(self.target_code, codes)
         for (_, o), s in zip(self._pending, sims):
             self.object_map.add_view(o.depth_m, o.pose, s)
         self._pending = []
+
+    def _view_codes(self, images: list[np.ndarray]) -> np.ndarray:
+        cache = self.code_cache
+        if cache is None:
+            return self.matcher.view_codes(np.stack(images))
+        keys = [hashlib.blake2b(im.tobytes(), digest_size=16).digest() for im in images]
+        todo = {k: im for k, im in zip(keys, images) if k not in cache}
+        if todo:
+            for k, code in zip(todo, self.matcher.view_codes(np.stack(list(todo.values())))):
+                cache[k] = code
+        return np.stack([cache[k] for k in keys])
 
     def primary(self) -> np.ndarray:
         """The primary channel the planner scores: object-map probability, 0 where visited."""

@@ -117,7 +117,16 @@ class EpisodeOutcome:
 class EpisodeRunner:
     """Runs episodes on one scene."""
 
-    def __init__(self, scene: Scene, config: WorldConfig | None = None, image_seed: int = 0):
+    def __init__(
+        self,
+        scene: Scene,
+        config: WorldConfig | None = None,
+        image_seed: int = 0,
+        view_cache: bool = False,
+    ):
+        """``view_cache``: students share the CNN's codes of identical views (a sweep's
+        episodes of one target retrace each other's first steps); exact with one torch
+        thread, as a sweep's workers run."""
         self.scene = scene
         self.config = config or WorldConfig()
         self.sim = IndoorSim(scene, self.config)
@@ -125,6 +134,8 @@ class EpisodeRunner:
         self.image_seed = image_seed
         self._codes: dict[int, np.ndarray] = {}
         self._proxies: dict[tuple[int, str, int, int], StudentProxy] = {}
+        self._episodes: dict[tuple[int, str, int], Episode] = {}
+        self._view_codes: dict[bytes, np.ndarray] | None = {} if view_cache else None
 
     def teacher_history(self, episode: Episode, camera_px: int) -> History:
         """The teacher's history of an episode, in its own frame (its start pose)."""
@@ -173,19 +184,26 @@ class EpisodeRunner:
         """The episode :meth:`run` runs (``student_start``, world frame, overrides its start)."""
         if scenario not in SCENARIOS:
             raise ConnavError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
-        episode = make_episode(
-            self.scene, self.sim.nav, self.sim.renderer, target_id, scenario, seed, self.config
-        )
+        key = (target_id, scenario, seed)
+        if key not in self._episodes:
+            # The same for every method and P^E of a sweep's group (~0.15 s to make).
+            self._episodes[key] = make_episode(
+                self.scene, self.sim.nav, self.sim.renderer, target_id, scenario, seed, self.config
+            )
+        episode = self._episodes[key]
         if student_start is not None:
             self.sim.nav.check_pose(student_start)
             episode = dataclasses.replace(episode, student_start=student_start)
         return episode
 
     def forget_teachers(self) -> None:
-        """Drop the cached proxies (teacher histories, their codes and localisers): a sweep
-        calls this when it moves on to the next (scenario, target), or memory grows by ~20 MB
-        per episode."""
+        """Drop the cached proxies (teacher histories, their codes and localisers), episodes
+        and view codes: a sweep calls this when it moves on to the next (scenario, target), or
+        memory grows by ~20 MB per episode."""
         self._proxies.clear()
+        self._episodes.clear()
+        if self._view_codes is not None:
+            self._view_codes.clear()
 
     def target_code(self, target_id: int) -> np.ndarray:
         """The cell head's code of the target image (what a student would send a proxy)."""
@@ -235,7 +253,14 @@ class EpisodeRunner:
             # student sets out and shared by every episode on it: not the episode's time.
             t0 = time.perf_counter()
         student = Student(
-            self.sim, self.target_code(target_id), self.matcher, acfg, self.config, rng, client
+            self.sim,
+            self.target_code(target_id),
+            self.matcher,
+            acfg,
+            self.config,
+            rng,
+            client,
+            self._view_codes,
         )
         first = self.sim.reset(episode.student_start)
         try:

@@ -773,7 +773,7 @@ class _Worker:
                 import ray
 
                 scene = ray.get(src)
-            self.runners[key] = EpisodeRunner(scene)
+            self.runners[key] = EpisodeRunner(scene, view_cache=True)
         return self.runners[key]
 
     def run(self, task: Task) -> dict[str, Any]:

@@ -50,16 +50,23 @@ class GridPaths:
         trav[r0, c0] = True
         self.shape: tuple[int, int] = (rows, cols)
         self.source: tuple[int, int] = (r0, c0)
+        # Search only the bounding box of the traversable cells: no path leaves it, and a
+        # robot's map is mostly unknown (a 501 x 501 grid, a few thousand known cells).
+        in_rows, in_cols = np.flatnonzero(trav.any(axis=1)), np.flatnonzero(trav.any(axis=0))
+        self._top, self._left = int(in_rows[0]), int(in_cols[0])
+        box = trav[self._top : int(in_rows[-1]) + 1, self._left : int(in_cols[-1]) + 1]
+        h, w = box.shape
+        self._width = w
 
-        # The graph has a node per cell (node id = row * cols + col) and four CSR slots per
-        # node, one per direction; a move that leaves the grid or touches a non-traversable
+        # The graph has a node per cell (node id = row * w + col) and four CSR slots per
+        # node, one per direction; a move that leaves the box or touches a non-traversable
         # cell is a self-loop instead, which a search ignores. No index remapping, no counting.
-        n = rows * cols
-        ids = np.arange(n, dtype=np.int32).reshape(rows, cols)
-        slots = np.empty((rows, cols, 4), dtype=np.int32)
+        n = h * w
+        ids = np.arange(n, dtype=np.int32).reshape(h, w)
+        slots = np.empty((h, w, 4), dtype=np.int32)
         slots[...] = ids[:, :, None]
-        vertical = trav[1:, :] & trav[:-1, :]  # (r, c) <-> (r + 1, c)
-        horizontal = trav[:, 1:] & trav[:, :-1]  # (r, c) <-> (r, c + 1)
+        vertical = box[1:, :] & box[:-1, :]  # (r, c) <-> (r + 1, c)
+        horizontal = box[:, 1:] & box[:, :-1]  # (r, c) <-> (r, c + 1)
         slots[1:, :, 0] = np.where(vertical, ids[:-1, :], ids[1:, :])  # up
         slots[:, 1:, 1] = np.where(horizontal, ids[:, :-1], ids[:, 1:])  # left
         slots[:, :-1, 2] = np.where(horizontal, ids[:, 1:], ids[:, :-1])  # right
@@ -67,13 +74,17 @@ class GridPaths:
         indptr = np.arange(0, 4 * n + 1, 4, dtype=np.int32)
         graph = sparse.csr_matrix((np.ones(4 * n), slots.ravel(), indptr), shape=(n, n))
 
+        start = (r0 - self._top) * w + (c0 - self._left)
         order, pred = csgraph.breadth_first_order(
-            graph, r0 * cols + c0, directed=True, return_predecessors=True
+            graph, start, directed=True, return_predecessors=True
         )
         self._pred = np.asarray(pred, dtype=np.int64)
         dist = np.full(n, np.inf)
         dist[order] = _bfs_levels(np.asarray(order, dtype=np.int64), self._pred, n)
-        self.distance_cells: FloatArray = dist.reshape(rows, cols)
+        self.distance_cells: FloatArray = np.full((rows, cols), np.inf)
+        self.distance_cells[self._top : self._top + h, self._left : self._left + w] = dist.reshape(
+            h, w
+        )
 
     def reachable(self, cells: ArrayLike) -> BoolArray:
         """For ``(N, 2)`` ``(row, col)`` cells, whether each is reachable (out of grid: False)."""
@@ -92,8 +103,8 @@ class GridPaths:
         rc = np.asarray(cell, dtype=np.int64).reshape(2)
         if not self.reachable(rc[None])[0]:
             return np.zeros((0, 2), dtype=np.int64)
-        cols = self.shape[1]
-        node = int(rc[0]) * cols + int(rc[1])
+        w = self._width
+        node = (int(rc[0]) - self._top) * w + (int(rc[1]) - self._left)
         nodes = [node]
         # One step per cell of this path (O(K)), not per cell of the grid.
         while True:
@@ -102,7 +113,7 @@ class GridPaths:
                 break
             nodes.append(node)
         flat = np.array(nodes[::-1], dtype=np.int64)
-        return np.stack([flat // cols, flat % cols], axis=1)
+        return np.stack([flat // w + self._top, flat % w + self._left], axis=1)
 
 
 def _bfs_levels(order: IntArray, pred: IntArray, n: int) -> IntArray:
