@@ -92,6 +92,24 @@ def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-unt
     assert cached._view_codes == {}
 
 
+def test_hypotheses_reach_the_localiser(runner: EpisodeRunner) -> None:
+    """TransferConfig.hypotheses is the number of hypotheses the proxy answers with."""
+    from connav.eval.episode import TransferConfig
+    from connav.geometry import SE2
+    from connav.transfer.messages import LocalizeQuery, decode, encode
+    from connav.transfer.proxy import encode_image
+
+    target = runner.scene.targets[0].id
+    episode = runner.episode(target, "start_goal", 0)
+    for n in (1, 3):
+        proxy = runner.configured_proxy(episode, TransferConfig(hypotheses=n))
+        view = runner.sim.reset(SE2(*episode.teacher_path[0]))  # a view the teacher had
+        reply = decode(proxy.handle(encode(LocalizeQuery(1, encode_image(view.rgb)))))
+        assert len(reply.hypotheses) == n  # type: ignore[union-attr]
+    with pytest.raises(ConnavError, match="hypotheses"):
+        TransferConfig(hypotheses=0)
+
+
 def test_metrics_are_consistent_with_the_trace(runner: EpisodeRunner) -> None:
     target = runner.scene.targets[2].id
     res = runner.run(target, "start_goal", "wo_merge", 0, AgentConfig(max_steps=200))

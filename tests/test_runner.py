@@ -160,6 +160,8 @@ BROKEN = [
     ({"agent": {"method": "frontier"}}, ["'agent.method'"]),
     ({"colour": "red"}, ["'colour'", "unknown config field"]),
     ({"teacher_camera_px": 8}, ["'teacher_camera_px'"]),
+    ({"hypotheses": 0}, ["'hypotheses'"]),
+    ({"hypotheses": "five"}, ["hypotheses"]),
 ]
 
 
@@ -420,6 +422,64 @@ def test_sigkilled_sweep_resumes_to_the_uninterrupted_rows(
     assert_ok(res := run("sweep", cfg, "--db", db, "--resume", "--no-progress"))
     assert f"0 episodes run, {N_GRID} already in" in res.stderr
     assert count(db) == N_GRID
+
+
+def _workers_of(pid: int) -> list[int]:
+    """The spawned worker processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (d / "cmdline").read_bytes()
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid and b"spawn_main" in cmdline:
+            out.append(int(d.name))
+    return out
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_end_with_a_killed_sweep(scene_dir: Path, tmp_path: Path) -> None:
+    """SIGKILL of the sweep's own process (not its group): its worker processes end too."""
+    cfg = write_yaml(tmp_path / "grid.yaml", grid(scene_dir))
+    cmd = [sys.executable, "-m", "connav.cli", "sweep", str(cfg), "--db", str(tmp_path / "o.db")]
+    proc = subprocess.Popen(
+        [*cmd, "--executor", "process", "--workers", "2", "--no-progress"],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        cwd=tmp_path,
+        start_new_session=True,  # the clean-up below can take the group
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while len(workers := _workers_of(proc.pid)) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, "no workers in 120 s"
+            time.sleep(0.05)
+        time.sleep(2.0)  # past their start-up: the workers are running episodes
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+        deadline = time.monotonic() + 30
+        while any(_running(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(_running(w) for w in workers)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
 
 
 @pytest.mark.slow

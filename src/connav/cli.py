@@ -776,7 +776,7 @@ def bench(
 def demo(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/demo"),
     seed: Annotated[int, typer.Option(help="House seed.")] = 0,
-    targets: Annotated[int, typer.Option(help="Targets of the small experiment.")] = 8,
+    targets: Annotated[int, typer.Option(help="Targets of the small experiment.")] = 16,
     workers: Annotated[int, typer.Option(help="Processes (default: all cores).")] = 0,
 ) -> None:
     """Generate a house, draw its map, target gallery and a few views; run a small version of

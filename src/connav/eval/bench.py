@@ -129,9 +129,10 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
 
 
 def _sweep_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
-    """The same small sweep (``wo_merge`` and ``frontier`` on 6 targets, scenario start,
-    200 actions at most) with the serial and the process executor (2 workers), each timed
-    once from a fresh database: the process pool's speed-up."""
+    """The same sweep (scenario start, 16 targets, ``proposed`` at P^E 0 and 1,
+    ``wo_merge`` and ``frontier``: 64 episodes, the paper's settings) with the serial and the
+    process executor (2 workers), each timed once from a fresh database: the process pool's
+    speed-up. A sweep too small hides it behind the workers' start-up (~5 s each)."""
     import os
 
     from connav.agent import AgentConfig
@@ -142,13 +143,14 @@ def _sweep_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     tmp = Path(tempfile.mkdtemp(prefix="connav-bench-sweep-"))
     try:
         scene.save(tmp / "scene")
-        ids = [o.id for o in scene.targets][: 2 if quick else 6]
+        ids = [o.id for o in scene.targets][: 2 if quick else 16]
         cfg = SweepConfig(
             scenes=(str(tmp / "scene"),),
             scenarios=("start",),
-            methods=("wo_merge", "frontier"),
+            methods=("proposed", "wo_merge", "frontier"),
+            p_errors=(0.0, 1.0),
             targets=tuple(ids),
-            agent=AgentConfig(max_steps=200),
+            agent=AgentConfig(max_steps=100) if quick else AgentConfig(),
         )
         out = []
         times: dict[str, float] = {}
@@ -158,7 +160,7 @@ def _sweep_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
             times[executor] = (time.perf_counter() - t0) * 1000.0
             out.append(
                 _result(
-                    f"sweep of {2 * len(ids)} episodes, {executor} executor",
+                    f"sweep of {4 * len(ids)} episodes, {executor} executor",
                     [times[executor]],
                     f"{workers or 1} worker(s), {os.cpu_count()} cores"
                     + (

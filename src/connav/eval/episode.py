@@ -43,16 +43,22 @@ LOCALIZERS = ("synthetic", "learned")
 @dataclass(frozen=True)
 class TransferConfig:
     """How ``proposed`` talks to its teacher: the localiser, its error rate P^E, the
-    teacher's camera (its history is recorded at ``teacher_camera_px``), and how many cells
-    the proxy sends."""
+    teacher's camera (its history is recorded at ``teacher_camera_px``), how many cells the
+    proxy sends, and how many of the localiser's hypotheses come back to be merged (the
+    paper's top N = 5)."""
 
     localizer: str = "synthetic"
     p_error: float = 0.0
     anchor: str = "view"  # synthetic: the pose of a right answer (see transfer.localizers)
     teacher_camera_px: int = 224
     top_k: int = 256
+    hypotheses: int = 5
 
     def __post_init__(self) -> None:
+        if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int):
+            raise ConnavError(f"hypotheses must be an integer >= 1, got {self.hypotheses!r}")
+        if self.hypotheses < 1:
+            raise ConnavError(f"hypotheses must be >= 1, got {self.hypotheses}")
         if self.localizer not in LOCALIZERS:
             raise ConnavError(
                 f"unknown localizer {self.localizer!r} (known: {', '.join(LOCALIZERS)})"
@@ -160,6 +166,7 @@ class EpisodeRunner:
             # Trained on the teacher's history once per proxy (the teacher's side).
             if not isinstance(proxy.localizer, LearnedLocalizer):
                 proxy.localizer = learned_localizer(proxy.history)
+            proxy.localizer.top_n = transfer.hypotheses
             return proxy
         teacher_start_inv = SE2(*episode.teacher_path[0]).inverse()
 
@@ -174,6 +181,7 @@ class EpisodeRunner:
             transfer.p_error,
             truth,
             np.random.default_rng([episode.seed, episode.target_id, 11]),
+            top_n=transfer.hypotheses,
             anchor=transfer.anchor,
         )
         return proxy

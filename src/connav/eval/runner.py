@@ -63,6 +63,7 @@ import math
 import multiprocessing as mp
 import os
 import queue as queue_mod
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -105,9 +106,10 @@ class SweepConfig:
     ``p_errors`` apply to ``proposed`` with the ``synthetic`` localiser only; ``anchor`` is
     that localiser's pose of a right answer. ``agent`` overrides the student's settings
     (e.g. ``max_steps``); its ``method`` comes from ``methods`` and may not be set.
-    ``teacher_camera_px``: the side of the teacher's views [px]. ``teacher``: a remote proxy
-    (``tcp://HOST:PORT``) that every ``proposed`` episode asks instead, with its CurveZMQ
-    keys (``teacher_key``: its public ``NAME.key``; ``client_key``: the students'
+    ``teacher_camera_px``: the side of the teacher's views [px]. ``hypotheses``: how many of
+    the localiser's hypotheses ``proposed`` merges (the paper's top N = 5). ``teacher``: a
+    remote proxy (``tcp://HOST:PORT``) that every ``proposed`` episode asks instead, with its
+    CurveZMQ keys (``teacher_key``: its public ``NAME.key``; ``client_key``: the students'
     ``NAME.key_secret``) and the student's wait for one reply and retries.
     """
 
@@ -121,6 +123,7 @@ class SweepConfig:
     seeds: tuple[int, ...] = (0,)
     agent: AgentConfig = field(default_factory=AgentConfig)
     teacher_camera_px: int = 224
+    hypotheses: int = 5
     scene_cache: str = "out/scenes"
     teacher: str | None = None
     teacher_key: str | None = None
@@ -271,6 +274,8 @@ def validate(cfg: SweepConfig) -> None:
         raise _field_error("agent.max_steps", f"must be >= 1, got {cfg.agent.max_steps}")
     if cfg.teacher_camera_px < 32:
         raise _field_error("teacher_camera_px", f"must be >= 32, got {cfg.teacher_camera_px}")
+    if cfg.hypotheses < 1:
+        raise _field_error("hypotheses", f"must be >= 1, got {cfg.hypotheses}")
     if not cfg.scene_cache:
         raise _field_error("scene_cache", "is an empty string")
     remote_teacher(cfg)
@@ -743,10 +748,13 @@ class _Settings:
     anchor: str
     teacher_camera_px: int
     teacher: RemoteTeacher | None = None
+    hypotheses: int = 5
 
 
 def _settings(cfg: SweepConfig) -> _Settings:
-    return _Settings(cfg.agent, cfg.anchor, cfg.teacher_camera_px, remote_teacher(cfg))
+    return _Settings(
+        cfg.agent, cfg.anchor, cfg.teacher_camera_px, remote_teacher(cfg), cfg.hypotheses
+    )
 
 
 class _Worker:
@@ -795,6 +803,7 @@ class _Worker:
                 p_error=task.p_e or 0.0,
                 anchor=self.settings.anchor,
                 teacher_camera_px=self.settings.teacher_camera_px,
+                hypotheses=self.settings.hypotheses,
             )
         return runner.run(
             task.target,
@@ -852,9 +861,24 @@ _PROC_WORKER: _Worker | None = None
 _PROC_QUEUE: Any = None
 
 
-def _proc_init(q: Any, folders: dict[str, str], settings: _Settings) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when the sweep's process ends, even by SIGKILL (Linux's
+    ``PR_SET_PDEATHSIG``), instead of running on alone; elsewhere a worker ends when it next
+    finds its pipe closed."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:  # the parent died before the call
+        os._exit(1)
+
+
+def _proc_init(q: Any, folders: dict[str, str], settings: _Settings, parent_pid: int) -> None:
     global _PROC_WORKER, _PROC_QUEUE
     import torch
+
+    _die_with_parent(parent_pid)
 
     torch.set_num_threads(1)  # one core per worker process
     _PROC_QUEUE = q
@@ -888,7 +912,10 @@ def _run_process(
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_proc_init, initargs=(q, folders, settings)
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_proc_init,
+        initargs=(q, folders, settings, os.getpid()),
     )
     error: str | None = None
     clean = False  # no exception on the way out: the rows still to come may be committed
