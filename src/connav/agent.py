@@ -251,7 +251,8 @@ class Student:
 
     def traversable(self) -> np.ndarray:
         occ = self.occupancy
-        return (occ.traversable(self.world.robot.radius_m) & occ.free) | self.trail
+        # occ.traversable is free cells only already.
+        return occ.traversable(self.world.robot.radius_m) | self.trail
 
     def planner_input(self, pose_xy: np.ndarray) -> PlannerInput:
         rc = self.grid.world_to_cell(pose_xy[None])[0]

@@ -312,7 +312,8 @@ class MoveLattice:
     def first_move(self, node: int) -> tuple[int, int]:
         """The first move ``(di, dj)`` of the path from the origin to ``node`` (reachable,
         not the origin)."""
-        while self.pred[node] != self.origin:
+        origin = self.origin
+        while self.pred[node] != origin:
             node = int(self.pred[node])
         na, nb = len(self.i), len(self.j)
         a, b = np.unravel_index(node, (na, nb))
