@@ -198,3 +198,52 @@ def test_reproduce_refuses_a_bad_executor_before_running(tmp_path: Path) -> None
     out = tmp_path / "rep"
     assert_error(run("reproduce", "--out", out, "--executor", "gpu"), "unknown executor",
                  absent=(out,))  # fmt: skip
+
+
+def test_paper_students_rows_get_their_own_labels_and_panels() -> None:
+    from connav.eval.report import PAPER_PREFIX
+
+    paper = [dict(r, student="paper") for r in ROWS[:4]]
+    assert config_label(paper[0]) == PAPER_PREFIX + "wo_merge"
+    curves = spl_curves(ROWS[:4] + paper)
+    assert list(curves) == ["start", "start (paper's student)"]
+    assert curves["start (paper's student)"] == curves["start"]  # same rows, own panel
+    labels = [s["config"] for s in summarise_rows(ROWS[:4] + paper)]
+    assert labels == ["wo_merge", "frontier", "paper: wo_merge", "paper: frontier"]
+
+
+def test_paired_summary_by_hand() -> None:
+    from connav.eval.report import paired_summary
+
+    table = {(p["config"], p["baseline"]): p for p in paired_summary(ROWS)}
+    # proposed P^E 0.2 on targets 0 and 1: 1.0 and 0.6 against wo_merge's 0.5 and 0.0.
+    p = table[("proposed P^E 0.2", "wo_merge")]
+    assert p["pairs"] == 2 and p["spl_diff"] == pytest.approx((0.5 + 0.6) / 2)
+    assert (p["better"], p["worse"], p["equal"]) == (2, 0, 0)
+    assert p["ci_low"] == pytest.approx(0.5) and p["ci_high"] == pytest.approx(0.6)
+    # ... and against frontier's 0.25 and 0.75: +0.75 and -0.15.
+    f = table[("proposed P^E 0.2", "frontier")]
+    assert f["spl_diff"] == pytest.approx(0.3) and (f["better"], f["worse"]) == (1, 1)
+    # P^E 0 has target 0 only: one pair each; learned has no baseline in start_goal.
+    assert table[("proposed P^E 0", "wo_merge")]["pairs"] == 1
+    assert not any(k[0] == "proposed (learned)" for k in table)
+
+
+def test_failure_summary_by_hand() -> None:
+    from connav.eval.report import failure_markdown, failure_summary
+
+    rows = [
+        row("start", "wo_merge", 0, 0.5, end_reason="detected"),
+        row("start", "wo_merge", 1, 0.0, end_reason="budget", entered_goal=True,
+            nearest_target_m=0.4, subgoals_excluded=3, subgoals_repeated=1),
+        row("start", "wo_merge", 2, 0.0, end_reason="explored", entered_goal=False,
+            nearest_target_m=2.0, subgoals_excluded=1, subgoals_repeated=0),
+        row("start", "frontier", 0, 0.0, end_reason="budget"),  # an older store's row
+    ]  # fmt: skip
+    wo, fr = failure_summary(rows)
+    assert (wo["detected"], wo["budget"], wo["explored"], wo["failures"]) == (1, 1, 1, 2)
+    assert wo["entered_goal"] == 1 and wo["nearest_m"] == pytest.approx(1.2)
+    assert wo["excluded"] == pytest.approx(2.0) and wo["repeated"] == pytest.approx(0.5)
+    assert fr["failures"] == 1 and fr["entered_goal"] is None and fr["nearest_m"] is None
+    text = failure_markdown([wo, fr])
+    assert "| start | frontier | 1 | 0 | 1 | 0 | 0 | – | – | – | – |" in text

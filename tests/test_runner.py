@@ -232,7 +232,8 @@ def test_paper_preset_is_the_papers_1600_episodes(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     cfg = preset("paper")
-    assert cfg == SweepConfig()
+    assert cfg.agent.student == "paper" and preset("search") == SweepConfig()
+    assert dataclasses.replace(cfg, agent=SweepConfig().agent) == SweepConfig()
     assert cfg.scenes == ("house:0",) and cfg.targets == 100 and cfg.seeds == (0,)
     monkeypatch.chdir(tmp_path)  # the house cache is relative: check nothing is written
     plans, tasks = resolve(cfg)

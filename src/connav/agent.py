@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,17 +39,22 @@ from connav.mapping.occupancy import OccupancyMap
 from connav.perception.cellhead import CellMatcher
 from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
 from connav.planning.local_planner import LocalPlanner
+from connav.planning.viewpoints import SearchConfig
 from connav.transfer.transport import TeacherClient
 from connav.world.sim import IndoorSim, Observation
 
 METHODS = ("wo_merge", "frontier", "proposed")
 OBJECT_MAP_VIEWS = ("look_around", "every")
+# "search": the detector-aware student (connav.search_student), the default; "paper": the
+# paper's student exactly as written (this module's Student), kept as the paper preset.
+STUDENTS = ("search", "paper")
 _PLANNER_OF = {"wo_merge": "info_gain", "frontier": "random_frontier", "proposed": "info_gain"}
 
 
 @dataclass(frozen=True)
 class AgentConfig:
     method: str = "wo_merge"
+    student: str = "search"  # see STUDENTS
     max_steps: int = 500  # actions, turns included
     map_half_size_m: float = 25.0  # the student's map spans ±this around its start
     visited_radius_m: float = 1.0
@@ -59,6 +65,11 @@ class AgentConfig:
     # the views of the turns once around (at the start, at sub-goals); "every" — every action's
     # view. Between look-arounds the robot observes depth only (obstacle map, detector).
     object_map_views: str = "look_around"
+    search: SearchConfig = field(default_factory=SearchConfig)  # the "search" student only
+
+    def __post_init__(self) -> None:
+        if self.student not in STUDENTS:
+            raise ConnavError(f"unknown student {self.student!r} (known: {', '.join(STUDENTS)})")
 
 
 @dataclass
@@ -74,6 +85,11 @@ class EpisodeTrace:
     localizations: int = 0
     novel_answers: int = 0
     transfer_errors: list[str] = field(default_factory=list)
+    # Why sub-goals were dropped: "unreachable" (no progress towards it), "unswept" (its
+    # cells stayed unchecked from there), "repeated" (chosen again with no new coverage).
+    exclusions: list[str] = field(default_factory=list)
+    repeated_subgoals: int = 0
+    plan_ms: list[float] = field(default_factory=list)  # each global-planning step [ms]
 
 
 class Student:
@@ -284,11 +300,7 @@ class Student:
         self.trace.steps += 1
         self.collided = obs.collided
         if obs.collided:
-            # A bump: whatever the map thought, the cell ahead is blocked.
-            ahead = obs.pose @ SE2(self.world.robot.step_m, 0.0, 0.0)
-            rc = self.grid.world_to_cell(ahead.xy[None])[0]
-            if self.grid.in_bounds(rc[None])[0]:
-                self.occupancy.logodds[rc[0], rc[1]] = self.occupancy.config.clamp_logodds
+            self._on_bump(obs, action)
         self.observe(obs)
         if self.sim.target_detected(target_id):
             self.trace.success = True
@@ -298,6 +310,14 @@ class Student:
             self.trace.end_reason = "budget"
             return True
         return False
+
+    def _on_bump(self, obs: Observation, action: str) -> None:
+        """A move the simulator refused: whatever the map thought, the cell ahead (along the
+        heading, whichever way the move went) is blocked."""
+        ahead = obs.pose @ SE2(self.world.robot.step_m, 0.0, 0.0)
+        rc = self.grid.world_to_cell(ahead.xy[None])[0]
+        if self.grid.in_bounds(rc[None])[0]:
+            self.occupancy.logodds[rc[0], rc[1]] = self.occupancy.config.clamp_logodds
 
     def _look_around(self, target_id: int) -> bool:
         """Turn once around (if configured) and localise on the views; True when over."""
@@ -329,7 +349,10 @@ class Student:
         while True:
             pose = self.trace.poses_own[-1]
             pose_xy = np.array(pose[:2])
-            subgoal: Subgoal | None = self.planner.choose(self.planner_input(pose_xy), self.rng)
+            inp = self.planner_input(pose_xy)
+            t_plan = time.perf_counter()
+            subgoal: Subgoal | None = self.planner.choose(inp, self.rng)
+            self.trace.plan_ms.append(1e3 * (time.perf_counter() - t_plan))
             if subgoal is None:
                 self.trace.end_reason = "explored"
                 return self.trace
@@ -357,3 +380,4 @@ class Student:
             if not moved:
                 # No progress towards this sub-goal: never choose it again.
                 self.excluded_xy.append((float(sxy[0]), float(sxy[1])))
+                self.trace.exclusions.append("unreachable")

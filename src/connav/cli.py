@@ -537,9 +537,13 @@ def episode_run(
     teacher_retries: Annotated[
         int, typer.Option(help="Retries of a request before the teacher is taken as gone.")
     ] = 2,
+    student: Annotated[
+        str, typer.Option(help="search (the default student) | paper (the paper's, as written).")
+    ] = "search",
 ) -> None:
     """Run one episode; write metrics.json and episode.png."""
     from connav import viz
+    from connav.agent import AgentConfig
     from connav.eval.episode import METHODS, EpisodeRunner, TransferConfig
     from connav.eval.plots import episode_outcome_figure
     from connav.fileio import atomic_write_many
@@ -568,12 +572,14 @@ def episode_run(
         elif teacher_key is not None or client_key is not None:
             raise ConnavError("--teacher-key and --client-key apply with --teacher")
         transfer = TransferConfig(localizer=localizer or "synthetic", p_error=pe)
+        agent = AgentConfig(student=student)
         runner = EpisodeRunner(Scene.load(scene))
         res = runner.run(
             target,
             scenario,
             method,
             seed,
+            agent=agent,
             student_start=start_pose,
             transfer=transfer,
             teacher=remote,
@@ -654,7 +660,10 @@ def sweep(
         Path | None, typer.Argument(help="Sweep config YAML (fields of SweepConfig).")
     ] = None,
     db: Annotated[Path | None, typer.Option(help="SQLite results file (required).")] = None,
-    preset: Annotated[str | None, typer.Option(help="A named sweep instead: paper.")] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="A named sweep instead: paper (the paper's student) | search."),
+    ] = None,
     executor: Annotated[str, typer.Option(help="serial | process | ray")] = "serial",
     workers: Annotated[
         int, typer.Option(help="process: processes; ray: actors (default: all cores).")
@@ -746,15 +755,17 @@ def reproduce(
     executor: Annotated[str, typer.Option(help="serial | process | ray")] = "process",
     workers: Annotated[int, typer.Option(help="Processes or actors (default: all cores).")] = 0,
 ) -> None:
-    """The paper's experiment (`sweep --preset paper`, 1,600 episodes) and its report, in OUT;
-    a rerun resumes where a stopped one ended."""
+    """The paper's experiment (1,600 episodes) twice, by the default student (`sweep --preset
+    search`, OUT/search.sqlite) and by the paper's (`--preset paper`, OUT/paper.sqlite), and
+    one report of both side by side in OUT; a rerun resumes where a stopped one ended."""
     from connav.eval.report import write_report_from_db
     from connav.eval.runner import preset, run_sweep
 
     try:
-        db = out / "results.sqlite"
-        run_sweep(preset("paper"), db, executor, workers or None, resume=True)
-        page = write_report_from_db(db, out)
+        dbs = {name: out / f"{name}.sqlite" for name in ("search", "paper")}
+        for name, db in dbs.items():
+            run_sweep(preset(name), db, executor, workers or None, resume=True)
+        page = write_report_from_db(dbs["search"], out, beside=[dbs["paper"]])
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(str(page))

@@ -321,19 +321,32 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
     assert isinstance(scene, Scene)
     runner = EpisodeRunner(scene)
     targets = [o.id for o in scene.targets][: 3 if quick else 8]
-    # A student map from a real run, to plan on.
-    probe = runner.run(targets[0], "start", "wo_merge", 0, AgentConfig(max_steps=120))
+    from connav.search_student import SearchStudent
+
+    # Student maps from real runs, to plan on: the paper's planner and the search's.
+    paper = AgentConfig(student="paper", max_steps=120)
+    probe = runner.run(targets[0], "start", "wo_merge", 0, paper)
     student = probe.student
     pose = student.trace.poses_own[-1]
     inp = student.planner_input(np.array(pose[:2]))
     rng = np.random.default_rng(0)
     out = [
         _result(
-            "one global-planning step (info_gain)",
+            "one global-planning step (info_gain, paper's student)",
             time_it(lambda: student.planner.choose(inp, rng), 10 if quick else 30),
             f"{int(inp.free.sum())} known free cells on a {inp.grid.rows}x{inp.grid.cols} map",
         )
     ]
+    searcher = runner.run(targets[0], "start", "wo_merge", 0, AgentConfig(max_steps=120)).student
+    assert isinstance(searcher, SearchStudent)
+    s_inp = searcher.search_input()
+    out.append(
+        _result(
+            "one global-planning step (viewpoints, search student)",
+            time_it(lambda: searcher.search_planner.choose(s_inp, rng), 10 if quick else 30),
+            f"{int(s_inp.free.sum())} known free cells, {int(s_inp.swept.sum())} swept",
+        )
+    )
     sim = runner.sim
     view = sim.observe()
     assert view.rgb is not None  # observe() always renders colour
@@ -351,11 +364,27 @@ def _navigation_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
             f"map of {student.object_map.n_views} views",
         )
     )
-    for method in ("wo_merge", "frontier", "proposed"):
-        for scenario in ("start", "start_goal"):
-            # proposed: the teacher's side (recording, structuring) is excluded from wall_s.
-            times = [runner.run(t, scenario, method, 0).wall_s * 1000.0 for t in targets]
-            out.append(_result(f"one episode end to end ({method}, {scenario})", times))
+    plan_ms: list[float] = []
+    for kind in ("search", "paper"):
+        agent = AgentConfig(student=kind)
+        for method in ("wo_merge", "frontier", "proposed"):
+            for scenario in ("start", "start_goal"):
+                # proposed: the teacher's side (recording, structuring) is excluded from wall_s.
+                runs = [runner.run(t, scenario, method, 0, agent) for t in targets]
+                if kind == "search":
+                    plan_ms += [ms for r in runs for ms in r.trace.plan_ms]
+                times = [r.wall_s * 1000.0 for r in runs]
+                who = "" if kind == "search" else ", paper's student"
+                out.append(_result(f"one episode end to end ({method}, {scenario}{who})", times))
+            runner.forget_teachers()
+    out.insert(
+        2,
+        _result(
+            "planning steps of the search student's episodes above",
+            plan_ms,
+            f"{len(plan_ms)} steps; the slowest is the max",
+        ),
+    )
     return out
 
 

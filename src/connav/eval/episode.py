@@ -22,6 +22,7 @@ from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import CellMatcher
+from connav.search_student import SearchStudent
 from connav.transfer.localizers import (
     ANCHORS,
     LearnedLocalizer,
@@ -91,6 +92,12 @@ class EpisodeOutcome:
     # hypotheses ties between their equal peaks, so its best cell is any one of them).
     first_top_error_m: float | None = None
     teacher: str | None = None  # the remote teacher's endpoint; None in process
+    student_kind: str = "search"  # AgentConfig.student
+    # Why a search ended, from ground truth (for the failure taxonomy): did the path ever
+    # stand on a cell from which the target is detectable, and how close [m] did the robot's
+    # centre come to the target's footprint.
+    entered_goal: bool = False
+    nearest_target_m: float | None = None
 
     def record(self) -> dict[str, Any]:
         rec: dict[str, Any] = {
@@ -113,6 +120,17 @@ class EpisodeOutcome:
             "merged_map_error_m": _round(self.merged_map_error_m),
             "first_top_error_m": _round(self.first_top_error_m),
         }
+        rec.update(
+            {
+                "student": self.student_kind,
+                "entered_goal": self.entered_goal,
+                "nearest_target_m": _round(self.nearest_target_m),
+                "subgoals": len(self.trace.subgoals_own),
+                "subgoals_excluded": len(self.trace.exclusions),
+                "subgoals_repeated": self.trace.repeated_subgoals,
+                "plan_ms_max": round(max(self.trace.plan_ms, default=0.0), 2),
+            }
+        )
         if self.teacher is not None:  # only then: in-process rows keep their columns
             errors = self.trace.transfer_errors
             rec["teacher"] = self.teacher
@@ -260,7 +278,8 @@ class EpisodeRunner:
             # The teacher's side (recording, structuring its history) is done before the
             # student sets out and shared by every episode on it: not the episode's time.
             t0 = time.perf_counter()
-        student = Student(
+        cls = SearchStudent if acfg.student == "search" else Student
+        student = cls(
             self.sim,
             self.target_code(target_id),
             self.matcher,
@@ -298,6 +317,7 @@ class EpisodeRunner:
         if top0 is not None and top0.max() > 0:
             best = _best_xy(top0, student.grid)
             f_err = float(np.hypot(*(episode.student_start.apply(best) - centre)))
+        entered, nearest = _approach(self.sim, self.scene, target_id, episode, trace)
         return EpisodeOutcome(
             episode,
             method,
@@ -314,7 +334,30 @@ class EpisodeRunner:
             m_err,
             f_err,
             teacher.endpoint if method == "proposed" and teacher is not None else None,
+            acfg.student,
+            entered,
+            nearest,
         )
+
+
+def _approach(
+    sim: IndoorSim, scene: Scene, target_id: int, episode: Episode, trace: EpisodeTrace
+) -> tuple[bool, float | None]:
+    """Whether the path stood on a goal cell, and its nearest approach [m] to the target's
+    footprint (its xy box), from the simulator's ground truth."""
+    pos = np.asarray(trace.positions_world, dtype=np.float64).reshape(-1, 2)
+    if len(pos) == 0:
+        return False, None
+    grid = sim.nav.grid
+    cells = grid.world_to_cell(pos)
+    goal = np.zeros(grid.shape, dtype=bool)
+    goal[episode.goal_cells[:, 0], episode.goal_cells[:, 1]] = True
+    ok = grid.in_bounds(cells)
+    entered = bool(goal[cells[ok, 0], cells[ok, 1]].any())
+    obj = scene.object(target_id)
+    lo, hi = np.asarray(obj.bbox_min[:2]), np.asarray(obj.bbox_max[:2])
+    gap = np.maximum(np.maximum(lo - pos, pos - hi), 0.0)
+    return entered, float(np.hypot(gap[:, 0], gap[:, 1]).min())
 
 
 def _best_xy(values: np.ndarray, grid: GridSpec) -> np.ndarray:

@@ -1,11 +1,15 @@
 """``connav report``: a results store → the paper's figure, a summary table and an HTML page.
 
 Configurations are labelled ``proposed P^E 0.2`` (synthetic localiser), ``proposed
-(learned)``, ``wo_merge`` and ``frontier``. The summary gives, per (scenario,
+(learned)``, ``wo_merge`` and ``frontier``, prefixed ``paper: `` for the paper's student (rows
+whose ``student`` is ``paper``), whose curves get panels of their own. The summary gives, per (scenario,
 configuration): episodes, success rate, mean SPL with a percentile-bootstrap 95 % interval
 (2,000 resamples of the episodes, seeded, so a report is reproducible byte for byte), mean
-SoftSPL, and bytes per episode (up + down, and down alone). All files are written at once
-(``summary.csv``, ``summary.md``, ``spl_per_target.png``, ``episode_K.png``,
+SoftSPL, and bytes per episode (up + down, and down alone); :func:`paired_summary` sets each
+``proposed`` configuration against the baselines target by target, and
+:func:`failure_summary` says how the episodes ended. All files are written at once
+(``summary.csv``, ``summary.md``, ``failures.md``, ``paired.md``, ``spl_per_target.png``,
+``episode_K.png``,
 ``report.html``) or not at all. A report draws a few episodes (:func:`pick_episodes`),
 re-run from the store's config.
 """
@@ -28,22 +32,29 @@ from connav.fileio import atomic_write_many
 BOOTSTRAP_RESAMPLES = 2000
 
 
+PAPER_PREFIX = "paper: "  # the configurations of the paper's student (AgentConfig.student)
+
+
 def config_label(row: dict[str, Any]) -> str:
-    """The configuration an episode row belongs to."""
+    """The configuration an episode row belongs to; rows of the paper's student (their
+    ``student`` field says so) are prefixed ``paper: ``."""
+    prefix = PAPER_PREFIX if row.get("student") == "paper" else ""
     if row["method"] != "proposed":
-        return str(row["method"])
+        return prefix + str(row["method"])
     if row.get("localizer") == "learned":
-        return "proposed (learned)"
-    return f"proposed P^E {float(row['p_e']):g}"
+        return prefix + "proposed (learned)"
+    return prefix + f"proposed P^E {float(row['p_e']):g}"
 
 
 def _label_order(labels: set[str]) -> list[str]:
-    def key(lab: str) -> tuple[int, float, str]:
-        if lab.startswith("proposed P^E "):
-            return (0, float(lab.split()[-1]), lab)
-        if lab.startswith("proposed"):
-            return (1, 0.0, lab)
-        return (2, 0.0 if lab == "wo_merge" else 1.0, lab)
+    def key(lab: str) -> tuple[int, int, float, str]:
+        paper = int(lab.startswith(PAPER_PREFIX))
+        base = lab.removeprefix(PAPER_PREFIX)
+        if base.startswith("proposed P^E "):
+            return (paper, 0, float(base.split()[-1]), lab)
+        if base.startswith("proposed"):
+            return (paper, 1, 0.0, lab)
+        return (paper, 2, 0.0 if base == "wo_merge" else 1.0, lab)
 
     return sorted(labels, key=key)
 
@@ -60,39 +71,43 @@ def bootstrap_ci(
     return float(lo), float(hi)
 
 
-def summarise_rows(rows: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]:
-    """One summary per (scenario, configuration), in scenario then configuration order."""
-    if not rows:
-        raise ConnavError("the results store holds no episodes")
+def _grouped(rows: list[dict[str, Any]]) -> list[tuple[str, str, list[dict[str, Any]]]]:
+    """``(scenario, configuration, its rows)`` in scenario then configuration order."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["scenario"], config_label(r)), []).append(r)
     order = _label_order({lab for _, lab in groups})
+    return [
+        (scenario, lab, groups[(scenario, lab)])
+        for scenario in sorted({s for s, _ in groups})
+        for lab in order
+        if (scenario, lab) in groups
+    ]
+
+
+def summarise_rows(rows: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]:
+    """One summary per (scenario, configuration), in scenario then configuration order."""
+    if not rows:
+        raise ConnavError("the results store holds no episodes")
     out: list[dict[str, Any]] = []
-    for scenario in sorted({s for s, _ in groups}):
-        for lab in order:
-            rs = groups.get((scenario, lab))
-            if not rs:
-                continue
-            rng = np.random.default_rng([seed, len(out)])
-            spl = [float(r["spl"]) for r in rs]
-            lo, hi = bootstrap_ci(spl, rng)
-            out.append(
-                {
-                    "scenario": scenario,
-                    "config": lab,
-                    "episodes": len(rs),
-                    "success": float(np.mean([bool(r["success"]) for r in rs])),
-                    "spl": float(np.mean(spl)),
-                    "spl_ci_low": lo,
-                    "spl_ci_high": hi,
-                    "soft_spl": float(np.mean([float(r["soft_spl"]) for r in rs])),
-                    "bytes_per_episode": float(
-                        np.mean([r["bytes_up"] + r["bytes_down"] for r in rs])
-                    ),
-                    "bytes_down_per_episode": float(np.mean([r["bytes_down"] for r in rs])),
-                }
-            )
+    for scenario, lab, rs in _grouped(rows):
+        rng = np.random.default_rng([seed, len(out)])
+        spl = [float(r["spl"]) for r in rs]
+        lo, hi = bootstrap_ci(spl, rng)
+        out.append(
+            {
+                "scenario": scenario,
+                "config": lab,
+                "episodes": len(rs),
+                "success": float(np.mean([bool(r["success"]) for r in rs])),
+                "spl": float(np.mean(spl)),
+                "spl_ci_low": lo,
+                "spl_ci_high": hi,
+                "soft_spl": float(np.mean([float(r["soft_spl"]) for r in rs])),
+                "bytes_per_episode": float(np.mean([r["bytes_up"] + r["bytes_down"] for r in rs])),
+                "bytes_down_per_episode": float(np.mean([r["bytes_down"] for r in rs])),
+            }
+        )
     return out
 
 
@@ -100,8 +115,146 @@ def spl_curves(rows: list[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
     """``[scenario][configuration]`` → the SPL of each of its episodes (target order)."""
     curves: dict[str, dict[str, list[float]]] = {}
     for r in sorted(rows, key=lambda r: (r["scenario"], r["target_id"], r["seed"])):
-        curves.setdefault(r["scenario"], {}).setdefault(config_label(r), []).append(float(r["spl"]))
+        # The paper's student gets panels of its own, beside the default student's.
+        label = config_label(r)
+        panel = r["scenario"]
+        if label.startswith(PAPER_PREFIX):
+            panel, label = f"{panel} (paper's student)", label.removeprefix(PAPER_PREFIX)
+        curves.setdefault(panel, {}).setdefault(label, []).append(float(r["spl"]))
     return dict(sorted(curves.items()))
+
+
+END_REASONS = ("detected", "budget", "explored")
+
+
+def failure_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """How the episodes of each (scenario, configuration) ended: the count per end reason
+    and, over the failures, how many ever stood where the detector could fire (the goal
+    region), their median nearest approach to the target [m], and the sub-goals they gave up
+    and chose again (per failure). Rows without those fields (older stores) count as None."""
+    out: list[dict[str, Any]] = []
+    for scenario, lab, rs in _grouped(rows):
+        fails = [r for r in rs if not r["success"]]
+        entered = [r["entered_goal"] for r in fails if r.get("entered_goal") is not None]
+        near = [r["nearest_target_m"] for r in fails if r.get("nearest_target_m") is not None]
+        excl = [r["subgoals_excluded"] for r in fails if r.get("subgoals_excluded") is not None]
+        rep = [r["subgoals_repeated"] for r in fails if r.get("subgoals_repeated") is not None]
+        ends = [r.get("end_reason", "") for r in rs]
+        out.append(
+            {
+                "scenario": scenario,
+                "config": lab,
+                "episodes": len(rs),
+                **{e: ends.count(e) for e in END_REASONS},
+                "other": sum(e not in END_REASONS for e in ends),
+                "failures": len(fails),
+                "entered_goal": sum(entered) if entered else None,
+                "nearest_m": float(np.median(near)) if near else None,
+                "excluded": float(np.mean(excl)) if excl else None,
+                "repeated": float(np.mean(rep)) if rep else None,
+            }
+        )
+    return out
+
+
+def paired_summary(rows: list[dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]:
+    """Each ``proposed`` configuration against each baseline of the same student, paired by
+    (scenario, target, seed): the mean SPL difference with a percentile-bootstrap 95 %
+    interval over the pairs, and how many pairs are better, worse or equal."""
+    by: dict[tuple[str, str], dict[tuple[Any, Any], float]] = {}
+    for r in rows:
+        by.setdefault((r["scenario"], config_label(r)), {})[(r["target_id"], r["seed"])] = float(
+            r["spl"]
+        )
+    out: list[dict[str, Any]] = []
+    labels = _label_order({lab for _, lab in by})
+    for scenario in sorted({s for s, _ in by}):
+        for lab in labels:
+            if not lab.removeprefix(PAPER_PREFIX).startswith("proposed"):
+                continue
+            prefix = PAPER_PREFIX if lab.startswith(PAPER_PREFIX) else ""
+            for base in (prefix + "wo_merge", prefix + "frontier"):
+                mine, theirs = by.get((scenario, lab)), by.get((scenario, base))
+                if not mine or not theirs:
+                    continue
+                keys = sorted(set(mine) & set(theirs))
+                if not keys:
+                    continue
+                d = np.array([mine[k] - theirs[k] for k in keys])
+                lo, hi = bootstrap_ci(d.tolist(), np.random.default_rng([seed, len(out)]))
+                out.append(
+                    {
+                        "scenario": scenario,
+                        "config": lab,
+                        "baseline": base,
+                        "pairs": len(keys),
+                        "spl_diff": float(d.mean()),
+                        "ci_low": lo,
+                        "ci_high": hi,
+                        "better": int((d > 0).sum()),
+                        "worse": int((d < 0).sum()),
+                        "equal": int((d == 0).sum()),
+                    }
+                )
+    return out
+
+
+_PAIRED_COLUMNS = (
+    ("scenario", "scenario", "{}"),
+    ("config", "configuration", "{}"),
+    ("baseline", "against", "{}"),
+    ("pairs", "pairs", "{}"),
+    ("spl_diff", "mean SPL difference", "{:+.3f}"),
+    ("ci_low", "95 % CI low", "{:+.3f}"),
+    ("ci_high", "95 % CI high", "{:+.3f}"),
+    ("better", "better", "{}"),
+    ("worse", "worse", "{}"),
+    ("equal", "equal", "{}"),
+)
+
+
+def _markdown(table: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
+    lines = ["| " + " | ".join(h for _, h, _ in columns) + " |"]
+    lines.append("|" + "---|" * len(columns))
+    for s in table:
+        lines.append("| " + " | ".join(_cell(s[k], f) for k, _, f in columns) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _html_table(table: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for _, h, _ in columns)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(_cell(s[k], f))}</td>" for k, _, f in columns) + "</tr>"
+        for s in table
+    )
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+_FAILURE_COLUMNS = (
+    ("scenario", "scenario", "{}"),
+    ("config", "configuration", "{}"),
+    ("episodes", "episodes", "{}"),
+    ("detected", "detected", "{}"),
+    ("budget", "budget", "{}"),
+    ("explored", "explored", "{}"),
+    ("other", "other", "{}"),
+    ("entered_goal", "failures that entered the goal region", "{}"),
+    ("nearest_m", "failures' median nearest approach [m]", "{:.2f}"),
+    ("excluded", "sub-goals given up per failure", "{:.1f}"),
+    ("repeated", "sub-goals repeated per failure", "{:.1f}"),
+)
+
+
+def _cell(value: Any, fmt: str) -> str:
+    return "–" if value is None else fmt.format(value)
+
+
+def failure_markdown(table: list[dict[str, Any]]) -> str:
+    return _markdown(table, _FAILURE_COLUMNS)
+
+
+def paired_markdown(table: list[dict[str, Any]]) -> str:
+    return _markdown(table, _PAIRED_COLUMNS)
 
 
 _COLUMNS = (
@@ -145,8 +298,9 @@ def pick_episodes(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         rs = [r for r in rows if r["scenario"] == scenario]
         first = _label_order({config_label(r) for r in rs})[0]
         mine = {(r["target_id"], r["seed"]): r for r in rs if config_label(r) == first}
-        base = {(r["target_id"], r["seed"]): r for r in rs if config_label(r) == "wo_merge"}
-        both = sorted(set(mine) & set(base)) if first != "wo_merge" else []
+        base_label = (PAPER_PREFIX if first.startswith(PAPER_PREFIX) else "") + "wo_merge"
+        base = {(r["target_id"], r["seed"]): r for r in rs if config_label(r) == base_label}
+        both = sorted(set(mine) & set(base)) if first != base_label else []
         if both:
             k = max(both, key=lambda k: (mine[k]["spl"] - base[k]["spl"], -k[0], -k[1]))
             picked += [mine[k], base[k]]
@@ -163,6 +317,8 @@ def _html(
     png: bytes,
     meta: dict[str, str],
     pictures: Sequence[tuple[str, bytes]] = (),
+    failures: Sequence[dict[str, Any]] = (),
+    paired: Sequence[dict[str, Any]] = (),
 ) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for _, h, _ in _COLUMNS)
     body = "".join(
@@ -170,6 +326,21 @@ def _html(
         + "".join(f"<td>{html.escape(f.format(s[k]))}</td>" for k, _, f in _COLUMNS)
         + "</tr>"
         for s in summary
+    )
+    ftable = (
+        "<h2>How episodes ended</h2><p>End reasons per configuration; over the failures, "
+        "how many ever stood where the detector could fire, how near they came to the "
+        "target, and the sub-goals they gave up or chose again.</p>"
+        + _html_table(failures, _FAILURE_COLUMNS)
+        if failures
+        else ""
+    )
+    ptable = (
+        "<h2>Paired by target</h2><p>Each <i>proposed</i> configuration against the baselines "
+        "of the same student: the mean SPL difference over the same episodes, with a "
+        "percentile-bootstrap 95 % interval.</p>" + _html_table(paired, _PAIRED_COLUMNS)
+        if paired
+        else ""
     )
     img = base64.b64encode(png).decode()
     about = "".join(
@@ -200,7 +371,7 @@ def _html(
         f"<img alt='SPL per target' src='data:image/png;base64,{img}' style='width:100%'>"
         f"<h2>Summary</h2><table><tr>{head}</tr>{body}</table>"
         "<p>Mean SPL with a percentile-bootstrap 95 % interval over the episodes.</p>"
-        f"{episodes}<h2>Provenance</h2><ul>{about}</ul><pre>{config}</pre></body></html>"
+        f"{ptable}{ftable}{episodes}<h2>Provenance</h2><ul>{about}</ul><pre>{config}</pre></body></html>"
     )
 
 
@@ -251,6 +422,8 @@ def write_report(
     from connav.viz import figure_png
 
     summary = summarise_rows(rows)
+    failures = failure_summary(rows)
+    paired = paired_summary(rows)
     curves = spl_curves(rows)
     order = _label_order({lab for c in curves.values() for lab in c})
     png = figure_png(spl_per_target_figure(curves, order))
@@ -261,18 +434,26 @@ def write_report(
         {
             out / "summary.csv": summary_csv(summary).encode(),
             out / "summary.md": summary_markdown(summary).encode(),
+            out / "failures.md": failure_markdown(failures).encode(),
+            out / "paired.md": paired_markdown(paired).encode(),
             out / "spl_per_target.png": png,
             **{out / f"episode_{k}.png": p for k, (_, p) in enumerate(pictures)},
-            page: _html(summary, png, meta, pictures).encode(),
+            page: _html(summary, png, meta, pictures, failures, paired).encode(),
         }
     )
     return page
 
 
-def write_report_from_db(db: str | Path, out_dir: str | Path, pictures: bool = True) -> Path:
-    """:func:`write_report` of a results database, with its episode pictures (re-run)."""
+def write_report_from_db(
+    db: str | Path, out_dir: str | Path, pictures: bool = True, beside: Sequence[str | Path] = ()
+) -> Path:
+    """:func:`write_report` of a results database, with its episode pictures (re-run);
+    ``beside``: more databases whose rows are reported side by side (the paper's student's
+    configurations get their own labels and panels); the pictures come from ``db``."""
     from connav.eval.runner import load_meta, load_rows
 
     rows, meta = load_rows(db), load_meta(db)
     shots = episode_pictures(rows, meta) if pictures else []
+    for other in beside:
+        rows = rows + load_rows(other)
     return write_report(rows, out_dir, meta, shots)

@@ -4,9 +4,10 @@ SQLite results store.
 A sweep is a grid ``scenes × scenarios × targets × seeds × methods (× P^E)``; ``proposed``
 with the ``synthetic`` localiser runs once per P^E of ``p_errors``, with ``learned`` once
 (P^E is then whatever the learned localiser does, and the row has no P^E). ``SweepConfig()``
-*is* the paper's experiment (``preset("paper")``): house 0, both scenarios, its first 100
+is the paper's experiment grid (``preset("search")``): house 0, both scenarios, its first 100
 targets, ``proposed`` at P^E ∈ {0, 0.2, 0.4, 0.6, 0.8, 1.0}, ``wo_merge`` and ``frontier``,
-seed 0: 2 × 100 × 8 = 1,600 episodes.
+seed 0: 2 × 100 × 8 = 1,600 episodes, run by the default (detector-aware) student;
+``preset("paper")`` is the same grid with the paper's student.
 
 Decisions:
 
@@ -87,7 +88,7 @@ from connav.transfer.network import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, RemoteTe
 from connav.world.scene import Scene
 
 EXECUTORS = ("serial", "process", "ray")
-PRESETS = ("paper",)
+PRESETS = ("paper", "search")
 NO_P_E = -1.0  # key sentinel: the row has no P^E
 NO_LOCALIZER = ""  # key sentinel: the row has no localiser
 SCHEMA_VERSION = 1
@@ -133,8 +134,12 @@ class SweepConfig:
 
 
 def preset(name: str) -> SweepConfig:
-    """A named sweep: ``paper`` = the paper's 1,600 episodes (``SweepConfig()``)."""
+    """A named sweep: ``paper`` = the paper's 1,600 episodes with the paper's student, exactly
+    as written; ``search`` = the same grid with the default, detector-aware student
+    (``SweepConfig()``)."""
     if name == "paper":
+        return SweepConfig(agent=AgentConfig(student="paper"))
+    if name == "search":
         return SweepConfig()
     raise ConnavError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 

@@ -25,8 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from connav.geometry import SE2, GridSpec, wrap_angle
-from connav.planning.paths import GridPaths
-from connav.world.navgrid import move_lattice
+from connav.planning.paths import GridPaths, map_lattice
 
 # Move name → unit direction in the robot's frame (x forward, y left).
 MOVES = {"forward": (1.0, 0.0), "left": (0.0, 1.0), "backward": (-1.0, 0.0), "right": (0.0, -1.0)}
@@ -115,26 +114,10 @@ class LocalPlanner:
     def _lattice_move(self, pose: SE2, goal_xy: np.ndarray, traversable: np.ndarray) -> str | None:
         """The first of the fewest clear moves from ``pose`` to within ``reach_m`` of the
         goal on the move lattice, or None when no sequence of moves gets there."""
-        g = self.grid
-        rows, cols = np.nonzero(traversable)
-        if len(rows) == 0:
+        if not traversable.any():
             return None
-        lo = np.minimum(g.cell_to_world(np.array([[rows.min(), cols.min()]]))[0], pose.xy)
-        hi = np.maximum(g.cell_to_world(np.array([[rows.max(), cols.max()]]))[0], pose.xy)
-        own = g.world_to_cell(pose.xy[None])[0]
-
-        def passable(points: np.ndarray) -> np.ndarray:
-            cells = g.world_to_cell(points.reshape(-1, 2))
-            ok = g.in_bounds(cells)
-            out = np.zeros(len(cells), dtype=bool)
-            out[ok] = traversable[cells[ok, 0], cells[ok, 1]]
-            out |= np.all(cells == own, axis=1)  # the robot may leave its own cell
-            return out.reshape(points.shape[:-1])
-
-        # The lattice axes: the robot's heading and its left; moves sampled every half cell.
-        lattice = move_lattice(
-            pose.xy, pose.yaw_rad, self.step_m, lo, hi, passable, g.resolution_m / 2, margin=1
-        )
+        # The lattice axes: the robot's heading and its left.
+        lattice = map_lattice(self.grid, traversable, pose.xy, pose.yaw_rad, self.step_m)
         near = np.hypot(*(lattice.xy.reshape(-1, 2) - goal_xy).T) <= self.reach_m
         cand = np.flatnonzero(near & np.isfinite(lattice.hops))
         if len(cand) == 0:

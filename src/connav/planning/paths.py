@@ -17,10 +17,15 @@ cells has length ``K - 1`` cells, ``(K - 1) * resolution`` metres.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import sparse
 from scipy.sparse import csgraph
+
+from connav.geometry import GridSpec
+from connav.world.navgrid import MoveLattice, move_lattice
 
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
@@ -132,3 +137,37 @@ def _bfs_levels(order: IntArray, pred: IntArray, n: int) -> IntArray:
     while bounds[-1] < m:
         bounds.append(int(np.searchsorted(parent_pos, bounds[-1], side="left")))
     return np.repeat(np.arange(len(bounds) - 1, dtype=np.int64), np.diff(bounds))
+
+
+def map_lattice(
+    grid: GridSpec,
+    traversable: np.ndarray,
+    xy: np.ndarray,
+    yaw_rad: float,
+    step_m: float,
+    blocked: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> MoveLattice:
+    """The robot's move lattice from ``xy`` (axes: ``yaw_rad`` and its left) over the box of
+    the ``traversable`` cells of a map on ``grid``: a move is clear when its points, every half
+    cell, stand on traversable cells, the robot's own cell always allowed (the latest map may
+    count it as inflated); ``blocked`` as :func:`~connav.world.navgrid.move_lattice`."""
+    xy = np.asarray(xy, dtype=np.float64)
+    rows, cols = np.nonzero(traversable)
+    if len(rows) == 0:
+        lo = hi = xy
+    else:
+        lo = np.minimum(grid.cell_to_world(np.array([[rows.min(), cols.min()]]))[0], xy)
+        hi = np.maximum(grid.cell_to_world(np.array([[rows.max(), cols.max()]]))[0], xy)
+    own = grid.world_to_cell(xy[None])[0]
+
+    def passable(points: np.ndarray) -> np.ndarray:
+        cells = grid.world_to_cell(points.reshape(-1, 2))
+        ok = grid.in_bounds(cells)
+        out = np.zeros(len(cells), dtype=bool)
+        out[ok] = traversable[cells[ok, 0], cells[ok, 1]]
+        out |= np.all(cells == own, axis=1)  # the robot may leave its own cell
+        return out.reshape(points.shape[:-1])
+
+    return move_lattice(
+        xy, yaw_rad, step_m, lo, hi, passable, grid.resolution_m / 2, margin=1, blocked=blocked
+    )

@@ -329,11 +329,14 @@ def move_lattice(
     passable: Callable[[np.ndarray], np.ndarray],
     sample_m: float,
     margin: int = 0,
+    blocked: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> MoveLattice:
     """Breadth-first search over the move lattice that covers the box ``[lo_xy, hi_xy]`` (plus
     ``margin`` nodes a side). ``passable(points (..., 2)) -> bool (...)`` says where the robot
     may stand; a move is clear when both its ends and points every ``<= sample_m`` along it
-    are passable (the simulator checks a move so)."""
+    are passable (the simulator checks a move so), and ``blocked(a (..., 2), b (..., 2)) ->
+    bool (...)``, when given, does not rule out the move between the nodes at ``a`` and ``b``
+    (moves the robot has seen refused)."""
     s = np.asarray(origin_xy, dtype=np.float64)
     c, sn = math.cos(yaw_rad), math.sin(yaw_rad)
     u, v = np.array([c, sn]), np.array([-sn, c])
@@ -356,6 +359,9 @@ def move_lattice(
             (node_ok[:-1, :] & node_ok[1:, :]) if axis == 0 else (node_ok[:, :-1] & node_ok[:, 1:])
         )
         keep = clear & ends
+        if blocked is not None:
+            end = xy[1:, :] if axis == 0 else xy[:, 1:]
+            keep &= ~blocked(start, end)
         src_parts.append((idx[:-1, :] if axis == 0 else idx[:, :-1])[keep])
         dst_parts.append((idx[1:, :] if axis == 0 else idx[:, 1:])[keep])
     src, dst = np.concatenate(src_parts), np.concatenate(dst_parts)

@@ -1,0 +1,447 @@
+"""Detector-aware search: choose where to look from next.
+
+The paper's planner scores frontier cells of the obstacle map; what finds a target, though, is
+the detector's 1.6 m, 40° cone. This planner's candidates are **viewpoints**: a node of the
+robot's own move lattice (``robot + step_m · (i, j)`` along its map's axes, an edge where the
+straight move is clear on the current map, :func:`~connav.world.navgrid.move_lattice`) and one
+of ``headings`` (8: the 45° turns), from which the detector would sweep cells that are not yet
+checked (:class:`~connav.mapping.coverage.DetectorCoverage`).
+
+**What a cell is worth** (:func:`search_values`), on the student's map:
+
+* swept cells and excluded cells: 0 (the detector has checked them, or they cannot be checked);
+* unswept cells that are not free floor (surfaces, unknown space): the object map's primary
+  score, but never below ``prior`` (the object map's value where it has no evidence, 0.5): the
+  learned similarity may raise a cell's turn, and only the ideal detector clears one;
+* unswept free floor: its primary score where the object map has evidence for it (above
+  ``prior``), else 0 — the depth camera saw floor there, so no object stands on it.
+
+**The simulated observation** from a viewpoint is the detector's cone: ``rays`` rays over the
+detector's field of view, each marched cell by cell to ``range_m`` and stopped by (and
+including) the first occupied cell; unknown cells are seen through (they may well be free).
+
+**The value of a viewpoint** follows the paper's rule on that observation: the max of the cell
+values it would sweep; ties (within 1e-9) by the max of the ``secondary`` channel, then the
+shorter route (lattice moves), then the more cells of positive value it would sweep. A
+viewpoint that would sweep fewer than ``min_new_cells`` such cells is not a candidate. The
+robot's own node is a candidate too: a turn in place wins whenever a turn would check as much
+as a drive.
+
+**Cost.** Viewpoints are evaluated in chunks, nearest first (by moves): the candidates of value
+``prior`` are decided by the first chunk that holds one, and viewpoints near cells worth more
+than ``prior`` are always evaluated. ``RandomViewpointPlanner`` (the ``frontier`` baseline of
+this student) draws uniformly among the nodes that hold a candidate.
+
+Grids are row-major ``(row = y, col = x)`` in the robot's map frame; headings are yaw [rad]
+counter-clockwise from +x.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from connav.errors import ConnavError
+from connav.geometry import GridSpec, disk_cells, wrap_angle
+from connav.planning.paths import map_lattice
+from connav.world.navgrid import MoveLattice
+
+IntArray = NDArray[np.int64]
+
+_TIE_EPS = 1e-9
+FACE_MOVES = ("useful", "always", "never")
+_CHUNK = 256
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Settings of the detector-aware search (the defaults are what the docs measure)."""
+
+    prior: float = 0.5  # a cell's value where the object map has no evidence
+    headings: int = 8  # view headings per node (360° / the robot's 45° turn)
+    rays: int = 11  # rays of the simulated detector cone
+    min_new_cells: int = 8  # a viewpoint must sweep at least this many cells of value > 0
+    max_failures: int = 2  # a cell claimed this often without being swept is excluded
+    # Ties of value go to the cheapest viewpoint: its moves, turns, and this times its
+    # straight-line distance from the start [moves] (0: only the robot's position counts).
+    anchor_weight: float = 1.0
+    # Turn to face a move (so the detector looks where the robot goes): "useful" when the
+    # cone ahead would check something, "always", or "never" (translate sideways/back).
+    face_moves: str = "always"
+    cnn_batch: int = 4  # the student's object map takes its views this many at a time
+    region_m: float = 2.0  # the frontier baseline's random regions: lattice tiles this wide
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.prior < 1.0:
+            raise ConnavError(f"SearchConfig.prior must be in (0, 1), got {self.prior!r}")
+        if self.face_moves not in FACE_MOVES:
+            raise ConnavError(
+                f"unknown face_moves {self.face_moves!r} (known: {', '.join(FACE_MOVES)})"
+            )
+        if not self.anchor_weight >= 0:
+            raise ConnavError(f"SearchConfig.anchor_weight must be >= 0, got {self.anchor_weight}")
+        if self.headings < 1 or self.rays < 1 or self.min_new_cells < 1 or self.max_failures < 1:
+            raise ConnavError(
+                "SearchConfig needs headings, rays, min_new_cells and max_failures >= 1"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class SearchInput:
+    """What the search planner sees, all on ``grid`` (row-major, map frame).
+
+    ``traversable``: where the robot may stand; ``occupied`` / ``free``: the obstacle map;
+    ``swept``: the detector's coverage; ``primary`` / ``secondary``: the object map's channels;
+    ``excluded``: cells that will not be claimed again; ``robot_xy`` [m]: the robot's position,
+    a node of its move lattice; ``own_cell_passable``: the robot may leave its own cell even
+    where the latest map inflates it.
+    """
+
+    grid: GridSpec
+    traversable: np.ndarray
+    occupied: np.ndarray
+    free: np.ndarray
+    swept: np.ndarray
+    primary: np.ndarray
+    secondary: np.ndarray
+    excluded: np.ndarray
+    robot_xy: np.ndarray
+    robot_yaw_rad: float
+    step_m: float
+    # Moves the robot has seen refused, as lattice node pairs ((i, j), (i', j')) in units of
+    # ``step_m`` from the map origin, both directions.
+    blocked_moves: frozenset[tuple[int, int, int, int]] = frozenset()
+
+    def __post_init__(self) -> None:
+        shape = self.grid.shape
+        for name in ("traversable", "occupied", "free", "swept", "primary", "secondary"):
+            a = np.asarray(getattr(self, name))
+            if a.shape != shape:
+                raise ValueError(f"SearchInput.{name} has shape {a.shape}, the grid {shape}")
+        if np.asarray(self.excluded).shape != shape:
+            raise ValueError("SearchInput.excluded must have the grid's shape")
+        for name in ("primary", "secondary"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"SearchInput.{name} must be finite")
+
+
+@dataclass(frozen=True, eq=False)
+class Viewpoint:
+    """A chosen viewpoint: where to stand [m], which way to look [rad], the lattice route there
+    from the robot (``(K, 2)`` positions, both ends included; ``K - 1`` moves), its value, tie
+    break, how many cells of positive value it would sweep, those cells (linear indices
+    ``row * cols + col``) and the cell of its value."""
+
+    xy: np.ndarray
+    heading_rad: float
+    route: np.ndarray
+    value: float
+    tie_break: float
+    new_cells: int
+    claimed: IntArray
+    best_cell: tuple[int, int]
+
+    @property
+    def moves(self) -> int:
+        return len(self.route) - 1
+
+
+def search_values(inp: SearchInput, prior: float) -> np.ndarray:
+    """The value of every cell (see the module docstring), float32 ``grid.shape``."""
+    p = np.asarray(inp.primary, dtype=np.float32)
+    surface = np.maximum(p, np.float32(prior))
+    floor = np.where(p > prior, p, np.float32(0.0))
+    value = np.where(np.asarray(inp.free, dtype=bool), floor, surface)
+    value[np.asarray(inp.swept, dtype=bool) | np.asarray(inp.excluded, dtype=bool)] = 0.0
+    return value.astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def cone_table(
+    range_m: float, fov_deg: float, resolution_m: float, headings: int, rays: int
+) -> tuple[IntArray, np.ndarray]:
+    """The simulated detector cone: cell offsets ``(headings, rays, K, 2)`` ``(d_row, d_col)``
+    (heading ``h`` looks along ``2 pi h / headings``; each ray is sampled every cell from the
+    viewpoint's own cell, ``k = 0``, to ``range_m``) and each sample's weight ``1 / m``, where
+    ``m`` is how many samples of its heading fall in its cell, so that summing the weights of
+    a heading's samples counts its distinct cells. Read-only, shared."""
+    k = np.arange(int(math.floor(range_m / resolution_m + 1e-9)) + 1) * resolution_m
+    half = math.radians(fov_deg) / 2.0
+    spread = np.linspace(-half, half, rays) if rays > 1 else np.zeros(1)
+    yaw = 2.0 * math.pi * np.arange(headings) / headings
+    angle = yaw[:, None] + spread[None, :]  # (H, R)
+    dx = np.cos(angle)[..., None] * k  # (H, R, K)
+    dy = np.sin(angle)[..., None] * k
+    table = np.stack([np.round(dy / resolution_m), np.round(dx / resolution_m)], axis=-1)
+    out = table.astype(np.int64)
+    # A sample that rounds to a cell beyond the range repeats the ray's last cell within it
+    # (weight 0 below), so the cone never claims what the detector cannot reach.
+    beyond = np.hypot(out[..., 0], out[..., 1]) * resolution_m > range_m + 1e-9
+    for i in range(1, out.shape[2]):
+        out[:, :, i][beyond[:, :, i]] = out[:, :, i - 1][beyond[:, :, i]]
+    weight = np.empty(out.shape[:-1])
+    n = out.shape[1] * out.shape[2]
+    for h in range(headings):
+        offs = out[h].reshape(n, 2)
+        _, inverse, counts = np.unique(offs, axis=0, return_inverse=True, return_counts=True)
+        weight[h] = (1.0 / counts[inverse.ravel()]).reshape(out.shape[1:3])
+    # Each cell once: a repeated (clamped) sample's share goes to the cell's other samples.
+    weight[beyond] = 0.0
+    for h in range(headings):
+        offs = out[h].reshape(n, 2)
+        _, inverse, counts = np.unique(offs, axis=0, return_inverse=True, return_counts=True)
+        kept = np.bincount(inverse.ravel(), weights=(~beyond[h]).ravel().astype(float))
+        w = np.where(beyond[h].ravel(), 0.0, 1.0 / np.maximum(kept[inverse.ravel()], 1.0))
+        weight[h] = w.reshape(out.shape[1:3])
+    out.flags.writeable = False
+    weight.flags.writeable = False
+    return out, weight
+
+
+def lattice_of(inp: SearchInput) -> MoveLattice:
+    """The robot's move lattice on the current map (its map's axes: yaw 0), without the moves
+    it has seen refused."""
+    refused = None
+    if inp.blocked_moves:
+        known = np.array(sorted(inp.blocked_moves), dtype=np.int64)
+
+        def refused(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            ia = np.rint(a / inp.step_m).astype(np.int64)
+            ib = np.rint(b / inp.step_m).astype(np.int64)
+            keys = np.concatenate([ia, ib], axis=-1).reshape(-1, 4)
+            hit = (keys[:, None, :] == known[None, :, :]).all(axis=-1).any(axis=1)
+            return hit.reshape(a.shape[:-1])
+
+    trav = np.asarray(inp.traversable, dtype=bool)
+    return map_lattice(inp.grid, trav, inp.robot_xy, 0.0, inp.step_m, blocked=refused)
+
+
+def route_to(lattice: MoveLattice, node: int) -> np.ndarray:
+    """Positions ``(K, 2)`` of the lattice path from the origin to ``node``, both included."""
+    xy = lattice.xy.reshape(-1, 2)
+    nodes = [node]
+    while nodes[-1] != lattice.origin:
+        nodes.append(int(lattice.pred[nodes[-1]]))
+    return xy[np.array(nodes[::-1])]
+
+
+class ViewpointPlanner:
+    """The search's global planner: the best viewpoint by the paper's rule (module docstring).
+
+    Args:
+        range_m: the detector's range [m] (the paper: 1.6 m).
+        fov_deg: the detector's full field of view [deg] (the paper: 40°).
+        config: :class:`SearchConfig`.
+    """
+
+    random = False
+
+    def __init__(self, range_m: float, fov_deg: float, config: SearchConfig | None = None) -> None:
+        if not range_m > 0 or not 0 < fov_deg <= 360:
+            raise ValueError(f"need range_m > 0 and 0 < fov_deg <= 360, got {range_m}, {fov_deg}")
+        self.range_m = float(range_m)
+        self.fov_deg = float(fov_deg)
+        self.config = config or SearchConfig()
+
+    # ------------------------------------------------------------------ evaluation
+    def sweep(
+        self,
+        cells: IntArray,
+        value: np.ndarray,
+        secondary: np.ndarray,
+        occupied: np.ndarray,
+        resolution_m: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For ``(M, 2)`` viewpoint cells, every heading: the max value, max secondary, count
+        of positive cells, and the arg-max cell (linear) of the simulated cone; plus the
+        visible-cell mask ``(M, H, R, K)`` and linear cells (for the chosen one's claim)."""
+        g = value.shape
+        table, weight = cone_table(
+            self.range_m,
+            self.fov_deg,
+            float(resolution_m),
+            self.config.headings,
+            self.config.rays,
+        )
+        r = cells[:, None, None, None, 0] + table[None, ..., 0]
+        c = cells[:, None, None, None, 1] + table[None, ..., 1]
+        inside = (r >= 0) & (r < g[0]) & (c >= 0) & (c < g[1])
+        flat = np.where(inside, r * g[1] + c, 0)
+        blocked = ~inside | occupied.reshape(-1)[flat]
+        # Cells up to and including the first blocked one along each ray.
+        before = np.cumsum(blocked, axis=-1) - blocked
+        visible = (before == 0) & inside
+        v = np.where(visible, value.reshape(-1)[flat], np.float32(0.0))
+        m = v.shape[0]
+        vh = v.reshape(m, v.shape[1], -1)
+        best = vh.argmax(axis=-1)
+        vmax = np.take_along_axis(vh, best[..., None], axis=-1)[..., 0]
+        s = np.where(visible, secondary.reshape(-1)[flat], np.float32(0.0))
+        smax = s.reshape(m, s.shape[1], -1).max(axis=-1)
+        # Distinct positive cells per heading: rays overlap near the viewpoint, and each
+        # sample weighs 1 / (its heading's samples in its cell).
+        pos = visible & (v > 0)
+        count = np.where(pos, weight[None], 0.0).reshape(m, v.shape[1], -1).sum(axis=-1)
+        best_flat = np.take_along_axis(flat.reshape(m, v.shape[1], -1), best[..., None], axis=-1)
+        return vmax, smax, count, best_flat[..., 0], np.where(pos, flat, -1)
+
+    def choose(self, inp: SearchInput, rng: np.random.Generator) -> Viewpoint | None:
+        """The next viewpoint; when none would sweep ``min_new_cells`` cells, one that sweeps
+        any (the leftovers: a small target may show only a few cells); None when nothing is
+        left to check."""
+        best = self._choose(inp, rng, self.config.min_new_cells)
+        if best is None and self.config.min_new_cells > 1:
+            best = self._choose(inp, rng, 1)
+        return best
+
+    def _choose(
+        self, inp: SearchInput, rng: np.random.Generator, min_cells: int
+    ) -> Viewpoint | None:
+        cfg = self.config
+        res = inp.grid.resolution_m
+        value = search_values(inp, cfg.prior)
+        secondary = np.asarray(inp.secondary, dtype=np.float32)
+        occupied = np.asarray(inp.occupied, dtype=bool)
+        lattice = lattice_of(inp)
+        hops = lattice.hops
+        reach = np.flatnonzero(np.isfinite(hops))
+        node_cells = inp.grid.world_to_cell(lattice.xy.reshape(-1, 2)[reach])
+        ok = inp.grid.in_bounds(node_cells)
+        reach, node_cells = reach[ok], node_cells[ok]
+        if len(reach) == 0:
+            return None
+        # One cell more than the range: the cone's rays round to cells.
+        radius_cells = self.range_m / res + 1.0
+        keep = _near(value > 0, node_cells, radius_cells)
+        reach, node_cells = reach[keep], node_cells[keep]
+        node_start = np.hypot(*lattice.xy.reshape(-1, 2)[reach].T) / inp.step_m
+        if len(reach) == 0:
+            return None
+        yaw = float(inp.robot_yaw_rad)
+        turn = 2.0 * math.pi / cfg.headings
+        # Turns from the robot's heading to each view heading (a drive turns on its way too).
+        heading_turns = np.abs(
+            np.round(np.asarray(wrap_angle(turn * np.arange(cfg.headings) - yaw)) / turn)
+        )
+        moves_all = hops[reach]
+        # The cost in actions, at least: the moves, two turns on the way, the anchor.
+        low = moves_all + np.where(moves_all > 0, 2.0, 0.0) + cfg.anchor_weight * node_start
+        # Viewpoints near a cell worth more than ``prior`` (or with a secondary score) may win
+        # on value: they are all evaluated; the others only win on cost, nearest first.
+        high = _near(
+            (value > cfg.prior + _TIE_EPS) | ((secondary > 0) & (value > 0)),
+            node_cells,
+            radius_cells,
+        )
+        if self.random:
+            # The frontier baseline: the nodes of one random region (a tile of
+            # ``region_m``) that holds a candidate, chosen among by cost as below.
+            tile = np.floor(lattice.xy.reshape(-1, 2)[reach] / cfg.region_m).astype(np.int64)
+            _, tile_id = np.unique(tile, axis=0, return_inverse=True)
+            tile_id = tile_id.ravel()
+            chunks = [np.flatnonzero(tile_id == t) for t in rng.permutation(tile_id.max() + 1)]
+            n_top = len(chunks)  # no early stop: each region is tried in turn
+        else:
+            rest = np.flatnonzero(~high)
+            rest = rest[np.lexsort((rest, low[rest]))]
+            top = np.flatnonzero(high)
+            chunks = [top[i : i + _CHUNK] for i in range(0, len(top), _CHUNK)]
+            n_top = len(chunks)
+            chunks += [rest[i : i + _CHUNK] for i in range(0, len(rest), _CHUNK)]
+        best: tuple[tuple[float, ...], int, int, int] | None = None
+        for k, idx in enumerate(chunks):
+            if len(idx) == 0:
+                continue
+            if best is not None and not self.random and k >= n_top:
+                # Nothing left is worth more than ``prior``; stop once nothing left is cheaper.
+                if -best[0][0] > cfg.prior + _TIE_EPS:
+                    break
+                if best[0][2] <= low[idx[0]]:
+                    break
+            vmax, smax, count, best_flat, _ = self.sweep(
+                node_cells[idx], value, secondary, occupied, res
+            )
+            valid = count >= min_cells - 1e-6
+            if not valid.any():
+                continue
+            mi, hi = np.nonzero(valid)
+            moves = moves_all[idx[mi]]
+            cost = moves + np.where(moves > 0, 2.0, heading_turns[hi])
+            cost = cost + cfg.anchor_weight * node_start[idx[mi]]
+            level = np.where(vmax[mi, hi] > cfg.prior + _TIE_EPS, vmax[mi, hi], cfg.prior)
+            keys = np.stack([-level, -smax[mi, hi], cost, -count[mi, hi]], axis=1)
+            j = _lexbest(keys)
+            key = tuple(float(x) for x in keys[j])
+            cand = (key, int(idx[mi[j]]), int(hi[j]), int(best_flat[mi[j], hi[j]]))
+            if best is None or _better(cand[0], best[0]):
+                best = cand
+            if self.random:
+                break  # the first region (in random order) that holds a candidate
+        if best is None:
+            return None
+        _, i, h, bflat = best
+        vmax, smax, count, _, claimed = self.sweep(
+            node_cells[i : i + 1], value, secondary, occupied, res
+        )
+        cl = claimed[0, h].ravel()
+        cl = np.unique(cl[cl >= 0])
+        node = int(reach[i])
+        cols = inp.grid.cols
+        return Viewpoint(
+            xy=lattice.xy.reshape(-1, 2)[node].copy(),
+            heading_rad=2.0 * math.pi * h / cfg.headings,
+            route=route_to(lattice, node),
+            value=float(vmax[0, h]),
+            tie_break=float(smax[0, h]),
+            new_cells=int(count[0, h]),
+            claimed=cl.astype(np.int64),
+            best_cell=(bflat // cols, bflat % cols),
+        )
+
+
+class RandomViewpointPlanner(ViewpointPlanner):
+    """The ``frontier`` baseline of the search student, as the paper's picks a random
+    frontier region: a uniformly random region (a ``region_m`` tile of the lattice, drawn
+    with the episode's ``rng``) among those that hold a candidate, and its best candidate by
+    cost, ignoring the object map."""
+
+    random = True
+
+
+def _near(mask: np.ndarray, cells: IntArray, radius_cells: float) -> np.ndarray:
+    """Whether each of ``cells`` lies within ``radius_cells`` of a cell of ``mask`` (computed
+    over the cells' bounding box only)."""
+    n = int(math.ceil(radius_cells))
+    r0 = max(0, int(cells[:, 0].min()) - n)
+    c0 = max(0, int(cells[:, 1].min()) - n)
+    r1 = min(mask.shape[0], int(cells[:, 0].max()) + n + 1)
+    c1 = min(mask.shape[1], int(cells[:, 1].max()) + n + 1)
+    box = np.ascontiguousarray(mask[r0:r1, c0:c1], dtype=np.uint8)
+    kernel = disk_cells(radius_cells).astype(np.uint8)
+    grown = cv2.dilate(box, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return grown[cells[:, 0] - r0, cells[:, 1] - c0].astype(bool)
+
+
+def _lexbest(keys: np.ndarray) -> int:
+    """Index of the lexicographically smallest row, each column compared within 1e-9."""
+    idx = np.arange(len(keys))
+    for col in range(keys.shape[1]):
+        k = keys[idx, col]
+        idx = idx[k <= k.min() + _TIE_EPS]
+        if len(idx) == 1:
+            break
+    return int(idx[0])
+
+
+def _better(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    for x, y in zip(a, b):
+        if x < y - _TIE_EPS:
+            return True
+        if x > y + _TIE_EPS:
+            return False
+    return False

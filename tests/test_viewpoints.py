@@ -1,0 +1,203 @@
+"""The detector-aware search planner (``connav.planning.viewpoints``) on hand-made grids.
+
+The grid is 0.1 m from (−0.05, −0.05), so cell (r, c) is centred at (0.1 c, 0.1 r) and the
+robot's move lattice (0.25 m) from (1.0, 1.0) visits x = 1.0 + 0.25 i.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from connav.errors import ConnavError
+from connav.geometry import GridSpec
+from connav.planning.viewpoints import (
+    RandomViewpointPlanner,
+    SearchConfig,
+    SearchInput,
+    ViewpointPlanner,
+    cone_table,
+    search_values,
+)
+
+GRID = GridSpec(-0.05, -0.05, 0.1, 40, 100)  # 4 m x 10 m
+
+
+def room(occupied_cells: list[tuple[int, int]] = ()) -> dict[str, np.ndarray]:  # type: ignore[assignment]
+    """A 4 m x 10 m room: walls on the border, free inside, every cell swept."""
+    occ = np.zeros(GRID.shape, dtype=bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    for r, c in occupied_cells:
+        occ[r, c] = True
+    free = ~occ
+    trav = np.zeros(GRID.shape, dtype=bool)
+    trav[3:-3, 3:-3] = True
+    trav &= ~_grow(occ, 2)
+    return {"occupied": occ, "free": free, "traversable": trav}
+
+
+def _grow(mask: np.ndarray, n: int) -> np.ndarray:
+    out = mask.copy()
+    for _ in range(n):
+        g = out.copy()
+        g[1:] |= out[:-1]
+        g[:-1] |= out[1:]
+        g[:, 1:] |= out[:, :-1]
+        g[:, :-1] |= out[:, 1:]
+        out = g
+    return out
+
+
+def make_input(maps: dict[str, np.ndarray], swept: np.ndarray, **kw: object) -> SearchInput:
+    p = kw.pop("primary", np.full(GRID.shape, 0.5, dtype=np.float32))
+    args = dict(
+        grid=GRID,
+        traversable=maps["traversable"],
+        occupied=maps["occupied"],
+        free=maps["free"],
+        swept=swept,
+        primary=p,
+        secondary=np.zeros(GRID.shape, dtype=np.float32),
+        excluded=np.zeros(GRID.shape, dtype=bool),
+        robot_xy=np.array([1.0, 1.0]),
+        robot_yaw_rad=0.0,
+        step_m=0.25,
+    )
+    args.update(kw)
+    return SearchInput(**args)  # type: ignore[arg-type]
+
+
+def test_cone_table_looks_along_its_heading_and_counts_cells_once() -> None:
+    table, weight = cone_table(1.6, 40.0, 0.1, 8, 11)
+    assert table.shape == (8, 11, 17, 2)
+    # The central ray of heading 0 runs along +col, of heading 2 (90°) along +row.
+    assert table[0, 5, :, 1].tolist() == list(range(17)) and not table[0, 5, :, 0].any()
+    assert table[2, 5, :, 0].tolist() == list(range(17)) and not table[2, 5, :, 1].any()
+    for h in range(8):
+        cells = {tuple(o) for o in table[h].reshape(-1, 2)}
+        assert weight[h].sum() == pytest.approx(len(cells))
+        # Every offset within the 1.6 m range, and within ±20° (plus rounding) of the heading.
+        d = np.hypot(*table[h].reshape(-1, 2).T.astype(float))
+        assert d.max() <= 16.0 + 0.71
+
+
+def test_search_values_by_hand() -> None:
+    grid = GridSpec(0.0, 0.0, 0.1, 1, 5)
+    free = np.array([[True, True, False, False, False]])
+    swept = np.array([[False, False, False, True, False]])
+    excluded = np.array([[False, False, False, False, True]])
+    primary = np.array([[0.3, 0.9, 0.2, 0.9, 0.9]], dtype=np.float32)
+    inp = SearchInput(
+        grid=grid,
+        traversable=free,
+        occupied=~free,
+        free=free,
+        swept=swept,
+        primary=primary,
+        secondary=np.zeros((1, 5), dtype=np.float32),
+        excluded=excluded,
+        robot_xy=np.array([0.05, 0.05]),
+        robot_yaw_rad=0.0,
+        step_m=0.25,
+    )
+    # Free floor: only evidence above the prior counts; a surface never falls below the prior;
+    # swept and excluded cells are worth nothing.
+    assert search_values(inp, 0.5).tolist() == [[0.0, pytest.approx(0.9), 0.5, 0.0, 0.0]]
+
+
+def test_goes_to_look_at_the_only_unswept_surface() -> None:
+    maps = room([(20, 70), (20, 71), (21, 70), (21, 71)])  # a 0.2 m box at (7.0, 2.0)
+    swept = np.ones(GRID.shape, dtype=bool)
+    box = np.zeros(GRID.shape, dtype=bool)
+    box[20:22, 70:72] = True
+    swept[box] = False
+    planner = ViewpointPlanner(1.6, 40.0, SearchConfig(min_new_cells=1))
+    vp = planner.choose(make_input(maps, swept), np.random.default_rng(0))
+    assert vp is not None
+    # The default asks a viewpoint to check at least 8 cells, but takes fewer when nothing
+    # else is left: the same choice.
+    dflt = ViewpointPlanner(1.6, 40.0).choose(make_input(maps, swept), np.random.default_rng(0))
+    assert dflt is not None and np.allclose(dflt.xy, vp.xy) and dflt.heading_rad == vp.heading_rad
+    # It stands within range of the box, looks at it, and its route is lattice moves.
+    centre = np.array([7.05, 2.05])
+    claimed = GRID.cell_to_world(np.stack(np.unravel_index(vp.claimed, GRID.shape), axis=1))
+    # Within range of the claimed cells (from the viewpoint's cell centre: 0.0708 m off).
+    assert np.hypot(*(claimed - vp.xy).T).max() <= 1.6 + 0.0708
+    bearing = math.atan2(centre[1] - vp.xy[1], centre[0] - vp.xy[0])
+    assert abs(math.remainder(bearing - vp.heading_rad, 2 * math.pi)) <= math.radians(45)
+    steps = np.diff(vp.route, axis=0)
+    assert np.allclose(np.sort(np.abs(steps), axis=1), [[0.0, 0.25]] * len(steps))
+    assert np.allclose(vp.route[0], [1.0, 1.0]) and np.allclose(vp.route[-1], vp.xy)
+    assert set(vp.claimed.tolist()) <= set(np.flatnonzero(box).tolist())
+    assert vp.value == pytest.approx(0.5) and vp.best_cell in {
+        (20, 70),
+        (20, 71),
+        (21, 70),
+        (21, 71),
+    }
+    # The nearest such viewpoint: no node nearer the start sees the box (the cost counts the
+    # distance from the start too, and this start is the robot's position).
+    assert vp.moves <= round((7.05 - 1.6 - 1.0) / 0.25) + round(1.0 / 0.25) + 2
+
+
+def test_higher_value_wins_over_a_nearer_prior_cell() -> None:
+    maps = room([(10, 20), (30, 85)])
+    swept = np.ones(GRID.shape, dtype=bool)
+    swept[10, 20] = swept[30, 85] = False
+    primary = np.full(GRID.shape, 0.5, dtype=np.float32)
+    primary[30, 85] = 0.9
+    cfg = SearchConfig(min_new_cells=1)
+    inp = make_input(maps, swept, primary=primary)
+    vp = ViewpointPlanner(1.6, 40.0, cfg).choose(inp, np.random.default_rng(0))
+    assert vp is not None and vp.best_cell == (30, 85) and vp.value == pytest.approx(0.9)
+    # Without the evidence the nearer cell wins.
+    vp = ViewpointPlanner(1.6, 40.0, cfg).choose(make_input(maps, swept), np.random.default_rng(0))
+    assert vp is not None and vp.best_cell == (10, 20)
+
+
+def test_a_wall_hides_what_lies_behind_it() -> None:
+    # A wall across the room at x = 5.0 (col 50) with the unswept box behind it at col 53:
+    # from the robot's side no cone reaches it, and the lattice cannot pass the wall.
+    cells = [(r, 50) for r in range(40)] + [(20, 53), (21, 53)]
+    maps = room(cells)
+    swept = np.ones(GRID.shape, dtype=bool)
+    swept[20:22, 53] = False
+    vp = ViewpointPlanner(1.6, 40.0).choose(make_input(maps, swept, **{}), np.random.default_rng(0))
+    assert vp is None  # nothing checkable is left on this side: the search is over
+
+
+def test_nothing_left_and_excluded_cells() -> None:
+    maps = room([(20, 70)])
+    swept = np.ones(GRID.shape, dtype=bool)
+    planner = ViewpointPlanner(1.6, 40.0, SearchConfig(min_new_cells=1))
+    assert planner.choose(make_input(maps, swept), np.random.default_rng(0)) is None
+    swept[18:23, 68:73] = False
+    excluded = np.zeros(GRID.shape, dtype=bool)
+    excluded[18:23, 68:73] = True
+    inp = make_input(maps, swept, excluded=excluded)
+    assert planner.choose(inp, np.random.default_rng(0)) is None
+    assert planner.choose(make_input(maps, swept), np.random.default_rng(0)) is not None
+
+
+def test_random_planner_is_seeded_and_picks_a_candidate() -> None:
+    maps = room([(5, 20), (5, 21), (34, 80), (34, 81)])
+    swept = np.ones(GRID.shape, dtype=bool)
+    swept[4:7, 19:23] = swept[33:36, 79:83] = False
+    planner = RandomViewpointPlanner(1.6, 40.0, SearchConfig(min_new_cells=1))
+    picks = [planner.choose(make_input(maps, swept), np.random.default_rng(s)) for s in range(8)]
+    assert all(p is not None for p in picks)
+    again = planner.choose(make_input(maps, swept), np.random.default_rng(3))
+    assert again is not None and np.allclose(again.xy, picks[3].xy)  # type: ignore[union-attr]
+    assert {p.best_cell[1] // 50 for p in picks if p is not None} == {0, 1}  # both patches
+
+
+def test_bad_input_is_refused() -> None:
+    maps = room()
+    with pytest.raises(ValueError, match="shape"):
+        make_input(maps, np.ones((3, 3), dtype=bool))
+    with pytest.raises(ValueError, match="finite"):
+        make_input(maps, np.ones(GRID.shape, dtype=bool), primary=np.full(GRID.shape, np.nan))
+    with pytest.raises(ConnavError, match="prior"):
+        SearchConfig(prior=1.5)
