@@ -736,12 +736,17 @@ def report(
     pictures: Annotated[
         bool, typer.Option(help="Re-run and draw a few episodes (two per scenario).")
     ] = True,
+    beside: Annotated[
+        list[Path] | None,
+        typer.Option(help="Another sweep's results file to report side by side (repeatable)."),
+    ] = None,
 ) -> None:
-    """The paper's figure, the summary table (CSV, Markdown) and an HTML page from --db."""
+    """The paper's figure, the summary, paired and failure tables (Markdown) and an HTML page
+    from --db (and each --beside store, e.g. the paper's student's sweep)."""
     from connav.eval.report import write_report_from_db
 
     try:
-        page = write_report_from_db(db, out, pictures)
+        page = write_report_from_db(db, out, pictures, beside=beside or [])
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(str(page))
@@ -749,9 +754,9 @@ def report(
 
 @app.command("reproduce")
 def reproduce(
-    out: Annotated[Path, typer.Option(help="Output folder (results.sqlite, the report).")] = Path(
-        "out/reproduce"
-    ),
+    out: Annotated[
+        Path, typer.Option(help="Output folder (search.sqlite, paper.sqlite, the report).")
+    ] = Path("out/reproduce"),
     executor: Annotated[str, typer.Option(help="serial | process | ray")] = "process",
     workers: Annotated[int, typer.Option(help="Processes or actors (default: all cores).")] = 0,
 ) -> None:

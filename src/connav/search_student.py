@@ -50,6 +50,7 @@ from connav.planning.viewpoints import (
 from connav.transfer.transport import TeacherClient
 from connav.world.sim import IndoorSim, Observation
 
+RANK_DISCOUNT = 1e-3
 # A move in the map's axes → the heading that faces it [rad].
 _FACING = {(1, 0): 0.0, (0, 1): math.pi / 2, (-1, 0): math.pi, (0, -1): -math.pi / 2}
 # The robot-frame translation that moves along a map axis, for each axis heading (k · 90°).
@@ -107,7 +108,13 @@ class SearchStudent(Student):
         # arrival views wait until a few are pending.
         if len(self._pending) >= self.config.search.cnn_batch or self.object_map.n_views == 0:
             self.flush_views()
-        p, _ = merge_channels(self.object_map.probability(), self.teacher_aligned)
+        # The paper's max over the aligned copies, each discounted by RANK_DISCOUNT per rank
+        # of its hypothesis: equal peaks of five copies go to the localiser's better
+        # hypotheses first, and a clearly higher cell still wins.
+        ranked = [
+            a * np.float32(1.0 - RANK_DISCOUNT * k) for k, a in enumerate(self.teacher_aligned)
+        ]
+        p, _ = merge_channels(self.object_map.probability(), ranked)
         return p
 
     def secondary(self) -> np.ndarray:
