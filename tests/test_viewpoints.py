@@ -201,3 +201,23 @@ def test_bad_input_is_refused() -> None:
         make_input(maps, np.ones(GRID.shape, dtype=bool), primary=np.full(GRID.shape, np.nan))
     with pytest.raises(ConnavError, match="prior"):
         SearchConfig(prior=1.5)
+
+
+def test_refused_moves_leave_the_lattice() -> None:
+    from connav.planning.viewpoints import lattice_of
+
+    maps = room()
+    swept = np.ones(GRID.shape, dtype=bool)
+    free = make_input(maps, swept)
+    blocked = make_input(maps, swept, blocked_moves=frozenset({(4, 4, 5, 4), (5, 4, 4, 4)}))
+
+    def hops_to(inp: SearchInput, xy: tuple[float, float]) -> float:
+        lat = lattice_of(inp)
+        node = int(np.argmin(np.hypot(*(lat.xy.reshape(-1, 2) - xy).T)))
+        return float(lat.hops[node])
+
+    # The robot stands at (1.0, 1.0) = node (4, 4); the move east to (1.25, 1.0) is refused:
+    # the way round (north, east, south) takes three moves, and the node beyond it four.
+    assert hops_to(free, (1.25, 1.0)) == 1 and hops_to(blocked, (1.25, 1.0)) == 3
+    assert hops_to(free, (1.5, 1.0)) == 2 and hops_to(blocked, (1.5, 1.0)) == 4
+    assert hops_to(blocked, (1.0, 1.25)) == 1  # other moves are untouched

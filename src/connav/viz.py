@@ -102,8 +102,10 @@ def episode_figure(
     subgoals_own: np.ndarray,
     target_own_xy: np.ndarray | None,
     title: str,
+    swept: np.ndarray | None = None,
 ) -> Figure:
-    """Two panels in the robot's own frame: the obstacle map with the path and sub-goals, and
+    """Two panels in the robot's own frame: the obstacle map with the path and sub-goals (and
+    the detector's ``swept`` cells, light green on free floor, dark green on surfaces), and
     the object map (log-odds) with the target (ground truth, drawn for the reader only)."""
     known = occupied | free
     rows, cols = np.nonzero(known)
@@ -119,6 +121,10 @@ def episode_figure(
     occ = np.full((r1 - r0, c1 - c0, 3), 0.55)
     occ[free[r0:r1, c0:c1]] = 1.0
     occ[occupied[r0:r1, c0:c1]] = 0.0
+    if swept is not None:
+        sw = swept[r0:r1, c0:c1]
+        occ[sw & free[r0:r1, c0:c1]] = (0.72, 0.92, 0.72)
+        occ[sw & occupied[r0:r1, c0:c1]] = (0.0, 0.45, 0.0)
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     axes[0].imshow(occ, origin="lower", extent=extent, interpolation="nearest")
     lo = np.where(known, object_logodds, np.nan)[r0:r1, c0:c1]

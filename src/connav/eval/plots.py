@@ -27,9 +27,13 @@ def spl_per_target_figure(
     (``wo_merge``, ``frontier``) are dashed grey and black."""
     scenarios = list(curves)
     labels = list(order) if order is not None else sorted({k for c in curves.values() for k in c})
-    fig, axes = plt.subplots(
-        1, max(1, len(scenarios)), figsize=(5.2 * max(1, len(scenarios)), 4.0), squeeze=False
-    )
+    # One row of panels; more than three (both students' scenarios) go two to a row.
+    n = max(1, len(scenarios))
+    ncols = 2 if n > 3 else n
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4.0 * nrows), squeeze=False)
+    for ax in axes.ravel()[len(scenarios) :]:
+        ax.set_visible(False)
     proposed = [lab for lab in labels if lab.startswith("proposed")]
     cmap = plt.get_cmap("viridis")
     style: dict[str, dict[str, Any]] = {
@@ -38,7 +42,7 @@ def spl_per_target_figure(
     }
     for i, lab in enumerate(proposed):
         style[lab] = {"color": cmap(i / max(1, len(proposed) - 1) * 0.9), "linestyle": "-"}
-    for ax, scenario in zip(axes[0], scenarios):
+    for ax, scenario in zip(axes.ravel(), scenarios):
         for lab in labels:
             if lab not in curves[scenario]:
                 continue
@@ -79,4 +83,5 @@ def episode_outcome_figure(outcome: Any, target_world_xy: np.ndarray) -> Figure:
         ep.student_start.inverse().apply(np.asarray(target_world_xy, dtype=float)),
         f"target {ep.target_id} · {ep.scenario} · {outcome.method} · {tr.end_reason} · "
         f"SPL {m.spl:.2f}",
+        getattr(getattr(st, "coverage", None), "swept", None),
     )

@@ -17,20 +17,25 @@ checked (:class:`~connav.mapping.coverage.DetectorCoverage`).
   ``prior``), else 0 — the depth camera saw floor there, so no object stands on it.
 
 **The simulated observation** from a viewpoint is the detector's cone: ``rays`` rays over the
-detector's field of view, each marched cell by cell to ``range_m`` and stopped by (and
-including) the first occupied cell; unknown cells are seen through (they may well be free).
+detector's field of view, each marched cell by cell to ``range_m`` (a sample that rounds to a
+cell beyond it repeats the ray's last cell) and stopped by (and including) the first occupied
+cell; unknown cells are seen through (they may well be free).
 
 **The value of a viewpoint** follows the paper's rule on that observation: the max of the cell
 values it would sweep; ties (within 1e-9) by the max of the ``secondary`` channel, then the
-shorter route (lattice moves), then the more cells of positive value it would sweep. A
-viewpoint that would sweep fewer than ``min_new_cells`` such cells is not a candidate. The
-robot's own node is a candidate too: a turn in place wins whenever a turn would check as much
+lower cost — its moves, its turns (from the robot's heading for a turn in place, 2 for any
+drive) and ``anchor_weight`` times its straight-line distance from the start [moves]: search
+near the start first —, then the more cells of positive value it would sweep. A viewpoint
+that would sweep fewer than ``min_new_cells`` such cells is not a candidate unless no
+viewpoint sweeps that many (then the leftovers: a small target may show only a few cells).
+The robot's own node is a candidate too: a turn in place wins whenever a turn checks as much
 as a drive.
 
-**Cost.** Viewpoints are evaluated in chunks, nearest first (by moves): the candidates of value
-``prior`` are decided by the first chunk that holds one, and viewpoints near cells worth more
-than ``prior`` are always evaluated. ``RandomViewpointPlanner`` (the ``frontier`` baseline of
-this student) draws uniformly among the nodes that hold a candidate.
+**Cost of planning.** Viewpoints near cells worth more than ``prior`` (or with a secondary
+score) are all evaluated; the others in chunks, cheapest first by a lower bound of their
+cost, until no chunk left can be cheaper than the best candidate so far.
+:class:`RandomViewpointPlanner` (the ``frontier`` baseline of this student) takes the
+candidates of one random region (a ``region_m`` tile) instead.
 
 Grids are row-major ``(row = y, col = x)`` in the robot's map frame; headings are yaw [rad]
 counter-clockwise from +x.
