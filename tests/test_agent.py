@@ -43,12 +43,13 @@ def test_frontier_baseline_is_seeded(runner: EpisodeRunner) -> None:
 
 
 def test_object_map_views(runner: EpisodeRunner) -> None:
-    """look_around: the first view and the turns once around feed the object map; every:
-    every action's view does. The obstacle map is built from every action either way."""
+    """The paper's student: look_around: the first view and the turns once around feed the
+    object map; every: every action's view does. The obstacle map is built from every action
+    either way."""
     target = runner.scene.targets[3].id
     counts = {}
     for views in ("look_around", "every"):
-        cfg = AgentConfig(max_steps=60, object_map_views=views)
+        cfg = AgentConfig(max_steps=60, object_map_views=views, student="paper")
         res = runner.run(target, "start", "wo_merge", 0, cfg)
         res.student.flush_views()
         counts[views] = (res.student.object_map.n_views, res.trace.steps)

@@ -74,6 +74,15 @@ RECORD = {
     "merged_map_error_m": None,
     "first_top_error_m": 1.5,
 }
+# Fields record() gained after the store's schema: they travel in `extra`, as designed.
+LATER = {
+    "student": "search",
+    "entered_goal": True,
+    "nearest_target_m": 0.4,
+    "subgoals": 6,
+    "subgoals_excluded": 1,
+    "subgoals_repeated": 0,
+}
 
 
 def grid(scene: Path, **over: Any) -> dict[str, Any]:
@@ -363,7 +372,8 @@ def test_reference_rows_fill_every_column(reference: Path, scene_dir: Path) -> N
     rows = load_rows(reference)
     assert len(rows) == N_GRID
     for r in rows:
-        assert set(r) == {*RECORD, "scene", "run"}  # no field fell into `extra`
+        # Every column of the schema is filled, and only the later fields are in `extra`.
+        assert set(r) == {*RECORD, *LATER, "scene", "run"}
         assert r["scene"] == str(scene_dir) and r["run"] == 1
     assert {(r["method"], r["p_e"], r["localizer"]) for r in rows} == {
         ("frontier", None, None),

@@ -128,7 +128,6 @@ class EpisodeOutcome:
                 "subgoals": len(self.trace.subgoals_own),
                 "subgoals_excluded": len(self.trace.exclusions),
                 "subgoals_repeated": self.trace.repeated_subgoals,
-                "plan_ms_max": round(max(self.trace.plan_ms, default=0.0), 2),
             }
         )
         if self.teacher is not None:  # only then: in-process rows keep their columns
