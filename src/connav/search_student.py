@@ -40,6 +40,7 @@ from connav.geometry import SE2, wrap_angle
 from connav.mapping.coverage import DetectorCoverage
 from connav.mapping.merge import merge_channels
 from connav.perception.cellhead import CellMatcher
+from connav.planning.local_planner import MOVES, segment_clear
 from connav.planning.viewpoints import (
     RandomViewpointPlanner,
     SearchInput,
@@ -53,13 +54,8 @@ from connav.world.sim import IndoorSim, Observation
 RANK_DISCOUNT = 1e-3
 # A move in the map's axes → the heading that faces it [rad].
 _FACING = {(1, 0): 0.0, (0, 1): math.pi / 2, (-1, 0): math.pi, (0, -1): -math.pi / 2}
-# The robot-frame translation that moves along a map axis, for each axis heading (k · 90°).
-_MOVE_NAMES = {
-    (1.0, 0.0): "forward",
-    (0.0, 1.0): "left",
-    (-1.0, 0.0): "backward",
-    (0.0, -1.0): "right",
-}
+# The robot-frame translation (x forward, y left) → its name.
+_MOVE_NAMES = {xy: name for name, xy in MOVES.items()}
 
 
 class SearchStudent(Student):
@@ -142,7 +138,7 @@ class SearchStudent(Student):
     def _on_bump(self, obs: Observation, action: str) -> None:
         """A refused move is a fact about that move, not an obstacle: the lattice drops it
         (an obstacle stamped ahead would be inflated and could close a doorway)."""
-        fx, fy = {"forward": (1, 0), "backward": (-1, 0), "left": (0, 1), "right": (0, -1)}[action]
+        fx, fy = MOVES[action]
         step = self.world.robot.step_m
         to = obs.pose @ SE2(fx * step, fy * step, 0.0)
         a = (int(round(obs.pose.x_m / step)), int(round(obs.pose.y_m / step)))
@@ -193,20 +189,6 @@ class SearchStudent(Student):
         open_ = ~(self.coverage.swept | self.occupancy.free | self.excluded)
         return float(w[open_[cells[:, 0], cells[:, 1]]].sum()) >= cfg.min_new_cells
 
-    def _move_clear(self, a: np.ndarray, b: np.ndarray, traversable: np.ndarray) -> bool:
-        """The straight move ``a → b`` stays on traversable cells once it leaves the robot's
-        own cell (sampled every half cell, as the lattice search checks it)."""
-        g = self.grid
-        n = max(2, int(math.ceil(np.hypot(*(b - a)) / (g.resolution_m / 2))) + 1)
-        pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        cells = g.world_to_cell(pts)
-        own = cells[0]
-        ok = g.in_bounds(cells)
-        if not np.all(ok):
-            return False
-        on = traversable[cells[:, 0], cells[:, 1]] | np.all(cells == own, axis=1)
-        return bool(np.all(on))
-
     def _drive(self, vp: Viewpoint, target_id: int) -> tuple[bool, str]:
         """Follow ``vp.route``; returns (episode over, how the drive ended: "reached",
         "blocked", "collided" or "swept")."""
@@ -218,7 +200,7 @@ class SearchStudent(Student):
             d = (int(round((nxt[0] - here[0]) / step)), int(round((nxt[1] - here[1]) / step)))
             if d not in _FACING:
                 return False, "blocked"  # not on the route any more (cannot happen on the lattice)
-            if not self._move_clear(here, nxt, self.traversable()):
+            if not segment_clear(self.grid, here, nxt, self.traversable()):
                 return False, "blocked"
             for turn in self._turns(self._move_heading(d, nxt)):
                 if self._act(turn, target_id):

@@ -31,6 +31,19 @@ from connav.planning.paths import GridPaths, map_lattice
 MOVES = {"forward": (1.0, 0.0), "left": (0.0, 1.0), "backward": (-1.0, 0.0), "right": (0.0, -1.0)}
 
 
+def segment_clear(grid: GridSpec, a: np.ndarray, b: np.ndarray, traversable: np.ndarray) -> bool:
+    """The straight move from ``a`` to ``b`` [m] stays on ``traversable`` cells of ``grid``
+    (sampled every half cell) once it has left the robot's own cell (which the latest map may
+    count as inflated)."""
+    n = max(2, int(math.ceil(np.linalg.norm(b - a) / (grid.resolution_m / 2))) + 1)
+    pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+    own = grid.world_to_cell(a[None])[0]
+    pts = pts[np.any(grid.world_to_cell(pts) != own, axis=1)]
+    cells = grid.world_to_cell(pts)
+    ok = grid.in_bounds(cells)
+    return bool(np.all(ok) and np.all(traversable[cells[:, 0], cells[:, 1]]))
+
+
 @dataclass(frozen=True)
 class Step:
     """What the local planner wants next: a list of actions, or a reason to stop."""
@@ -68,17 +81,6 @@ class LocalPlanner:
         rc = self._cell(xy)
         return math.inf if rc is None else float(self.field[rc])
 
-    def _clear(self, a: np.ndarray, b: np.ndarray, traversable: np.ndarray) -> bool:
-        """The segment from ``a`` to ``b`` stays on traversable cells once it has left the
-        robot's own cell (which the latest map may count as inflated)."""
-        n = max(2, int(math.ceil(np.linalg.norm(b - a) / (self.grid.resolution_m / 2))) + 1)
-        pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        own = self.grid.world_to_cell(a[None])[0]
-        pts = pts[np.any(self.grid.world_to_cell(pts) != own, axis=1)]
-        cells = self.grid.world_to_cell(pts)
-        ok = self.grid.in_bounds(cells)
-        return bool(np.all(ok) and np.all(traversable[cells[:, 0], cells[:, 1]]))
-
     def next_step(self, pose: SE2, traversable: np.ndarray) -> Step:
         """The actions for the next move from ``pose`` on the current map's ``traversable``."""
         goal_xy = self.grid.cell_to_world(np.array([self.subgoal_rc]))[0]
@@ -92,7 +94,7 @@ class LocalPlanner:
             value = self._value(target.xy)
             if not (math.isfinite(value) and value < here):
                 continue
-            if not self._clear(pose.xy, target.xy, traversable):
+            if not segment_clear(self.grid, pose.xy, target.xy, traversable):
                 unclear_progress = True  # progress there would cross unknown or new obstacles
                 continue
             if best is None or value < best[0]:
