@@ -24,8 +24,9 @@ cell; unknown cells are seen through (they may well be free).
 **The value of a viewpoint** follows the paper's rule on that observation: the max of the cell
 values it would sweep; ties (within 1e-9) by the max of the ``secondary`` channel, then the
 lower cost — its moves, its turns (from the robot's heading for a turn in place, 2 for any
-drive) and ``anchor_weight`` times its straight-line distance from the start [moves]: search
-near the start first —, then the more cells of positive value it would sweep. A viewpoint
+drive) and ``anchor_weight`` times the straight-line distance from the start [moves] of the
+nearest cell it would sweep: look near the start first, from wherever that is seen best —,
+then the more cells of positive value it would sweep. A viewpoint
 that would sweep fewer than ``min_new_cells`` such cells is not a candidate unless no
 viewpoint sweeps that many (then the leftovers: a small target may show only a few cells).
 The robot's own node is a candidate too: a turn in place wins whenever a turn checks as much
@@ -72,8 +73,9 @@ class SearchConfig:
     rays: int = 11  # rays of the simulated detector cone
     min_new_cells: int = 8  # a viewpoint must sweep at least this many cells of value > 0
     max_failures: int = 2  # a cell claimed this often without being swept is excluded
-    # Ties of value go to the cheapest viewpoint: its moves, turns, and this times its
-    # straight-line distance from the start [moves] (0: only the robot's position counts).
+    # Ties of value go to the cheapest viewpoint: its moves, turns, and this times the
+    # straight-line distance from the start [moves] of the nearest cell it would sweep (0:
+    # only the robot's position counts).
     anchor_weight: float = 1.0
     # Turn to face a move (so the detector looks where the robot goes): "useful" when the
     # cone ahead would check something, "always", or "never" (translate sideways/back).
@@ -252,8 +254,21 @@ class ViewpointPlanner:
         self.range_m = float(range_m)
         self.fov_deg = float(fov_deg)
         self.config = config or SearchConfig()
+        self._start_key: tuple[GridSpec, float] | None = None
+        self._start_cache = np.zeros((0, 0), dtype=np.float32)
 
     # ------------------------------------------------------------------ evaluation
+    def _start_moves(self, grid: GridSpec, step_m: float) -> np.ndarray:
+        """Each cell's straight-line distance from the start (the map origin) [moves]."""
+        key = (grid, step_m)
+        if self._start_key != key:
+            rc = np.indices(grid.shape).reshape(2, -1).T
+            xy = grid.cell_to_world(rc)
+            d = np.hypot(xy[:, 0], xy[:, 1]) / step_m
+            self._start_cache = d.astype(np.float32).reshape(grid.shape)
+            self._start_key = key
+        return self._start_cache
+
     def sweep(
         self,
         cells: IntArray,
@@ -261,10 +276,12 @@ class ViewpointPlanner:
         secondary: np.ndarray,
         occupied: np.ndarray,
         resolution_m: float,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        start_moves: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For ``(M, 2)`` viewpoint cells, every heading: the max value, max secondary, count
-        of positive cells, and the arg-max cell (linear) of the simulated cone; plus the
-        visible-cell mask ``(M, H, R, K)`` and linear cells (for the chosen one's claim)."""
+        of positive cells, and the arg-max cell (linear) of the simulated cone; the linear
+        cells of positive value ``(M, H, R, K)``, -1 elsewhere (for the chosen one's claim);
+        and the least ``start_moves`` (a ``grid.shape`` map) over those cells, inf if none."""
         g = value.shape
         table, weight = cone_table(
             self.range_m,
@@ -293,7 +310,9 @@ class ViewpointPlanner:
         pos = visible & (v > 0)
         count = np.where(pos, weight[None], 0.0).reshape(m, v.shape[1], -1).sum(axis=-1)
         best_flat = np.take_along_axis(flat.reshape(m, v.shape[1], -1), best[..., None], axis=-1)
-        return vmax, smax, count, best_flat[..., 0], np.where(pos, flat, -1)
+        d = np.where(pos, start_moves.reshape(-1)[flat], np.float32(np.inf))
+        near = d.reshape(m, v.shape[1], -1).min(axis=-1)
+        return vmax, smax, count, best_flat[..., 0], np.where(pos, flat, -1), near
 
     def choose(self, inp: SearchInput, rng: np.random.Generator) -> Viewpoint | None:
         """The next viewpoint; when none would sweep ``min_new_cells`` cells, one that sweeps
@@ -335,7 +354,10 @@ class ViewpointPlanner:
         )
         moves_all = hops[reach]
         # The cost in actions, at least: the moves, two turns on the way, the anchor.
-        low = moves_all + np.where(moves_all > 0, 2.0, 0.0) + cfg.anchor_weight * node_start
+        start_moves = self._start_moves(inp.grid, inp.step_m)
+        # A cone's cells lie within its range of its node: a lower bound of their anchor.
+        near_low = np.maximum(node_start - self.range_m / inp.step_m, 0.0)
+        low = moves_all + np.where(moves_all > 0, 2.0, 0.0) + cfg.anchor_weight * near_low
         # Viewpoints near a cell worth more than ``prior`` (or with a secondary score) may win
         # on value: they are all evaluated; the others only win on cost, nearest first.
         high = _near(
@@ -368,8 +390,8 @@ class ViewpointPlanner:
                     break
                 if best[0][2] <= low[idx[0]]:
                     break
-            vmax, smax, count, best_flat, _ = self.sweep(
-                node_cells[idx], value, secondary, occupied, res
+            vmax, smax, count, best_flat, _, near = self.sweep(
+                node_cells[idx], value, secondary, occupied, res, start_moves
             )
             valid = count >= min_cells - 1e-6
             if not valid.any():
@@ -377,7 +399,7 @@ class ViewpointPlanner:
             mi, hi = np.nonzero(valid)
             moves = moves_all[idx[mi]]
             cost = moves + np.where(moves > 0, 2.0, heading_turns[hi])
-            cost = cost + cfg.anchor_weight * node_start[idx[mi]]
+            cost = cost + cfg.anchor_weight * near[mi, hi]
             level = np.where(vmax[mi, hi] > cfg.prior + _TIE_EPS, vmax[mi, hi], cfg.prior)
             keys = np.stack([-level, -smax[mi, hi], cost, -count[mi, hi]], axis=1)
             j = _lexbest(keys)
@@ -390,8 +412,8 @@ class ViewpointPlanner:
         if best is None:
             return None
         _, i, h, bflat = best
-        vmax, smax, count, _, claimed = self.sweep(
-            node_cells[i : i + 1], value, secondary, occupied, res
+        vmax, smax, count, _, claimed, _ = self.sweep(
+            node_cells[i : i + 1], value, secondary, occupied, res, start_moves
         )
         cl = claimed[0, h].ravel()
         cl = np.unique(cl[cl >= 0])
