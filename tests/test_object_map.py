@@ -495,3 +495,15 @@ def test_stacked_views_equal_view_by_view(seed: int, estimator: str, calibration
     lo, covered = StackedViews(GRID, cfg, geoms).logodds(np.stack(sims))
     np.testing.assert_allclose(lo, om.logodds(), atol=1e-4)
     assert np.array_equal(covered, om.covered())
+
+
+def test_probability_is_kept_until_the_next_view_and_read_only() -> None:
+    om = paper()
+    om.add_view(wall(5.0), ORIGIN, 0.8)
+    p = om.probability()
+    assert om.probability() is p and not p.flags.writeable
+    expect = 1.0 / (1.0 + np.exp(-om.logodds().astype(np.float64)))
+    np.testing.assert_allclose(p, expect, rtol=1e-6)
+    om.add_view(wall(5.0), SE2(0.0, 0.0, math.pi), 0.2)
+    q = om.probability()
+    assert q is not p and not np.array_equal(q, p)

@@ -221,3 +221,47 @@ def test_refused_moves_leave_the_lattice() -> None:
     assert hops_to(free, (1.25, 1.0)) == 1 and hops_to(blocked, (1.25, 1.0)) == 3
     assert hops_to(free, (1.5, 1.0)) == 2 and hops_to(blocked, (1.5, 1.0)) == 4
     assert hops_to(blocked, (1.0, 1.25)) == 1  # other moves are untouched
+
+
+def test_the_anchor_is_where_the_cells_lie_not_where_the_robot_stands() -> None:
+    """Two equal unswept segments, 1.4 m ahead of and behind the robot (which faces the far
+    one). By the viewpoint's own distance from the start, looking ahead costs nothing and
+    wins; by the cells' distance from the start, the segment near the start goes first."""
+    grid = GridSpec(-5.05, -0.05, 0.1, 40, 100)  # x in [-5, 5], y in [0, 4]; start (0, 0)
+    occ = np.zeros(grid.shape, dtype=bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    near = np.zeros(grid.shape, dtype=bool)
+    far = np.zeros(grid.shape, dtype=bool)
+    near[6, 44:57] = True  # y = 0.6 m, x in [-0.6, 0.6]: 0.6 m from the start
+    far[34, 44:57] = True  # y = 3.4 m: 3.4 m from the start
+    occ |= near | far
+    trav = np.zeros(grid.shape, dtype=bool)
+    trav[3:-3, 3:-3] = True
+    trav &= ~_grow(occ, 2)
+    swept = ~(near | far)
+    inp = SearchInput(
+        grid=grid,
+        traversable=trav,
+        occupied=occ,
+        free=~occ,
+        swept=swept,
+        primary=np.full(grid.shape, 0.5, dtype=np.float32),
+        secondary=np.zeros(grid.shape, dtype=np.float32),
+        excluded=np.zeros(grid.shape, dtype=bool),
+        robot_xy=np.array([0.0, 2.0]),
+        robot_yaw_rad=math.pi / 2,
+        step_m=0.25,
+    )
+    vp = ViewpointPlanner(1.6, 40.0).choose(inp, np.random.default_rng(0))
+    assert vp is not None
+    assert set(vp.claimed.tolist()) <= set(np.flatnonzero(near).tolist())
+    assert vp.best_cell[0] == 6
+    assert abs(math.remainder(vp.heading_rad - 1.5 * math.pi, 2 * math.pi)) <= math.radians(45)
+    # Without the anchor the robot just looks ahead: no move, no turn.
+    plain = ViewpointPlanner(1.6, 40.0, SearchConfig(anchor_weight=0.0)).choose(
+        inp, np.random.default_rng(0)
+    )
+    assert (
+        plain is not None and plain.moves == 0 and plain.heading_rad == pytest.approx(math.pi / 2)
+    )
+    assert set(plain.claimed.tolist()) <= set(np.flatnonzero(far).tolist())

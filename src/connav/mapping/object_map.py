@@ -123,6 +123,8 @@ class ObjectMap:
             )
         self._records: list[_Record] = []
         self._cache: np.ndarray | None = None
+        self._prob_of: np.ndarray | None = None  # the log-odds ``_prob`` was computed from
+        self._prob = np.zeros((0, 0), dtype=np.float32)
         dirs = pinhole_directions(camera.width_px, camera.height_px, camera.hfov_deg)
         self._dirs = dirs.reshape(camera.height_px, camera.width_px, 3)
         r = self.config.radius_m
@@ -267,8 +269,14 @@ class ObjectMap:
         return self._cache
 
     def probability(self) -> np.ndarray:
-        """The primary channel: ``sigmoid(logodds)`` in [0, 1]; 0.5 where nothing is known."""
-        return expit(self.logodds()).astype(np.float32)
+        """The primary channel: ``sigmoid(logodds)`` in [0, 1]; 0.5 where nothing is known
+        (read-only: kept until the next view)."""
+        lo = self.logodds()
+        if self._prob_of is not lo:
+            self._prob = expit(lo).astype(np.float32)
+            self._prob.flags.writeable = False
+            self._prob_of = lo
+        return self._prob
 
     def covered(self) -> np.ndarray:
         """Cells that at least one view covered."""

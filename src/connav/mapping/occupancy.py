@@ -195,19 +195,21 @@ class OccupancyMap:
             # the nearby floor need far fewer samples than the longest one (flattened, ragged).
             length = np.hypot(du, dv) * span / cfg.ray_sample_cells
             n = np.maximum(2, np.ceil(length).astype(np.int64) + 1)
-            ray = np.repeat(np.arange(len(n)), n)
-            k = np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
-            t = t_lo[ray] + k / (n[ray] - 1) * span[ray]
-            miss_mask = self._cell_mask(u0 + t * du[ray], v0 + t * dv[ray])
+            total = int(n.sum())
+            k = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+            # np.repeat copies each ray's values along its samples (cheaper than gathers).
+            t = np.repeat(t_lo, n) + k / np.repeat(n - 1, n) * np.repeat(span, n)
+            miss_mask = self._cell_mask(u0 + t * np.repeat(du, n), v0 + t * np.repeat(dv, n))
         else:
             miss_mask = np.zeros(grid.rows * grid.cols, dtype=bool)
         miss_mask &= ~hit_mask  # a cell both hit and seen through this update counts as a hit
 
         flat = self.logodds.reshape(-1)  # a view: the grid is C-contiguous
-        flat[hit_mask] += np.float32(cfg.hit_logodds)
-        flat[miss_mask] += np.float32(cfg.miss_logodds)
         touched = np.flatnonzero(hit_mask | miss_mask)
-        flat[touched] = np.clip(flat[touched], -cfg.clamp_logodds, cfg.clamp_logodds)
+        step = np.where(
+            hit_mask[touched], np.float32(cfg.hit_logodds), np.float32(cfg.miss_logodds)
+        )
+        flat[touched] = np.clip(flat[touched] + step, -cfg.clamp_logodds, cfg.clamp_logodds)
 
     def _check_depth(self, depth_m: np.ndarray) -> np.ndarray:
         d = np.asarray(depth_m)

@@ -273,15 +273,16 @@ class ViewpointPlanner:
         self,
         cells: IntArray,
         value: np.ndarray,
-        secondary: np.ndarray,
+        secondary: np.ndarray | None,
         occupied: np.ndarray,
         resolution_m: float,
         start_moves: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For ``(M, 2)`` viewpoint cells, every heading: the max value, max secondary, count
-        of positive cells, and the arg-max cell (linear) of the simulated cone; the linear
-        cells of positive value ``(M, H, R, K)``, -1 elsewhere (for the chosen one's claim);
-        and the least ``start_moves`` (a ``grid.shape`` map) over those cells, inf if none."""
+        of positive cells (``secondary`` None: all zero), and the arg-max cell (linear) of the
+        simulated cone; the linear cells of positive value ``(M, H, R, K)``, -1 elsewhere
+        (for the chosen one's claim); and the least ``start_moves`` (a ``grid.shape`` map)
+        over those cells, inf if none."""
         g = value.shape
         table, weight = cone_table(
             self.range_m,
@@ -296,15 +297,18 @@ class ViewpointPlanner:
         flat = np.where(inside, r * g[1] + c, 0)
         blocked = ~inside | occupied.reshape(-1)[flat]
         # Cells up to and including the first blocked one along each ray.
-        before = np.cumsum(blocked, axis=-1) - blocked
-        visible = (before == 0) & inside
+        visible = inside.copy()
+        visible[..., 1:] &= ~np.logical_or.accumulate(blocked, axis=-1)[..., :-1]
         v = np.where(visible, value.reshape(-1)[flat], np.float32(0.0))
         m = v.shape[0]
         vh = v.reshape(m, v.shape[1], -1)
         best = vh.argmax(axis=-1)
         vmax = np.take_along_axis(vh, best[..., None], axis=-1)[..., 0]
-        s = np.where(visible, secondary.reshape(-1)[flat], np.float32(0.0))
-        smax = s.reshape(m, s.shape[1], -1).max(axis=-1)
+        if secondary is None:  # all zero
+            smax = np.zeros(vmax.shape, dtype=np.float32)
+        else:
+            s = np.where(visible, secondary.reshape(-1)[flat], np.float32(0.0))
+            smax = s.reshape(m, s.shape[1], -1).max(axis=-1)
         # Distinct positive cells per heading: rays overlap near the viewpoint, and each
         # sample weighs 1 / (its heading's samples in its cell).
         pos = visible & (v > 0)
@@ -380,6 +384,7 @@ class ViewpointPlanner:
             chunks = [top[i : i + _CHUNK] for i in range(0, len(top), _CHUNK)]
             n_top = len(chunks)
             chunks += [rest[i : i + _CHUNK] for i in range(0, len(rest), _CHUNK)]
+        cone_secondary = secondary if secondary.any() else None
         best: tuple[tuple[float, ...], int, int, int] | None = None
         for k, idx in enumerate(chunks):
             if len(idx) == 0:
@@ -391,7 +396,7 @@ class ViewpointPlanner:
                 if best[0][2] <= low[idx[0]]:
                     break
             vmax, smax, count, best_flat, _, near = self.sweep(
-                node_cells[idx], value, secondary, occupied, res, start_moves
+                node_cells[idx], value, cone_secondary, occupied, res, start_moves
             )
             valid = count >= min_cells - 1e-6
             if not valid.any():
@@ -413,7 +418,7 @@ class ViewpointPlanner:
             return None
         _, i, h, bflat = best
         vmax, smax, count, _, claimed, _ = self.sweep(
-            node_cells[i : i + 1], value, secondary, occupied, res, start_moves
+            node_cells[i : i + 1], value, cone_secondary, occupied, res, start_moves
         )
         cl = claimed[0, h].ravel()
         cl = np.unique(cl[cl >= 0])
