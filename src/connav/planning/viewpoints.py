@@ -158,6 +158,27 @@ class Viewpoint:
         return len(self.route) - 1
 
 
+@dataclass(frozen=True, eq=False)
+class ConeSweep:
+    """The simulated cone from ``M`` viewpoints along ``H`` headings: per (viewpoint,
+    heading) the max value, max secondary, count of distinct positive cells and the linear
+    cell of the max value; per sample ``S = rays · K`` whether it sees a cell of positive
+    value (``pos``) and its linear cell (``flat``)."""
+
+    vmax: np.ndarray  # (M, H) float32
+    smax: np.ndarray  # (M, H) float32
+    count: np.ndarray  # (M, H) float64
+    best_flat: IntArray  # (M, H)
+    pos: np.ndarray  # (M, H, S) bool
+    flat: IntArray  # (M, H, S)
+
+    def nearest(self, cell_values: np.ndarray, mi: IntArray, hi: IntArray) -> np.ndarray:
+        """For the pairs ``(mi, hi)``: the least of ``cell_values`` (a ``grid.shape`` map)
+        over the positive cells each would sweep, inf if none."""
+        d = np.where(self.pos[mi, hi], cell_values.reshape(-1)[self.flat[mi, hi]], np.inf)
+        return d.min(axis=-1)
+
+
 def search_values(inp: SearchInput, prior: float) -> np.ndarray:
     """The value of every cell (see the module docstring), float32 ``grid.shape``."""
     p = np.asarray(inp.primary, dtype=np.float32)
@@ -276,13 +297,9 @@ class ViewpointPlanner:
         secondary: np.ndarray | None,
         occupied: np.ndarray,
         resolution_m: float,
-        start_moves: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """For ``(M, 2)`` viewpoint cells, every heading: the max value, max secondary, count
-        of positive cells (``secondary`` None: all zero), and the arg-max cell (linear) of the
-        simulated cone; the linear cells of positive value ``(M, H, R, K)``, -1 elsewhere
-        (for the chosen one's claim); and the least ``start_moves`` (a ``grid.shape`` map)
-        over those cells, inf if none."""
+    ) -> ConeSweep:
+        """The simulated cone from each of ``(M, 2)`` viewpoint cells along every heading
+        (``secondary`` None: all zero), as a :class:`ConeSweep`."""
         g = value.shape
         table, weight = cone_table(
             self.range_m,
@@ -291,20 +308,33 @@ class ViewpointPlanner:
             self.config.headings,
             self.config.rays,
         )
-        r = cells[:, None, None, None, 0] + table[None, ..., 0]
-        c = cells[:, None, None, None, 1] + table[None, ..., 1]
-        inside = (r >= 0) & (r < g[0]) & (c >= 0) & (c < g[1])
-        flat = np.where(inside, r * g[1] + c, 0)
-        blocked = ~inside | occupied.reshape(-1)[flat]
+        lo, hi = table.reshape(-1, 2).min(axis=0), table.reshape(-1, 2).max(axis=0)
+        if (
+            cells[:, 0].min() + lo[0] >= 0
+            and cells[:, 0].max() + hi[0] < g[0]
+            and cells[:, 1].min() + lo[1] >= 0
+            and cells[:, 1].max() + hi[1] < g[1]
+        ):
+            # Every cone on the grid (the usual case): offsets of the flat index suffice.
+            offsets = table[..., 0] * g[1] + table[..., 1]
+            flat = (cells[:, 0] * g[1] + cells[:, 1])[:, None, None, None] + offsets[None]
+            blocked = occupied.reshape(-1)[flat]
+            visible = np.ones(flat.shape, dtype=bool)
+        else:
+            r = cells[:, None, None, None, 0] + table[None, ..., 0]
+            c = cells[:, None, None, None, 1] + table[None, ..., 1]
+            inside = (r >= 0) & (r < g[0]) & (c >= 0) & (c < g[1])
+            flat = np.where(inside, r * g[1] + c, 0)
+            blocked = ~inside | occupied.reshape(-1)[flat]
+            visible = inside
         # Cells up to and including the first blocked one along each ray.
-        visible = inside.copy()
         visible[..., 1:] &= ~np.logical_or.accumulate(blocked, axis=-1)[..., :-1]
         v = np.where(visible, value.reshape(-1)[flat], np.float32(0.0))
         m = v.shape[0]
         vh = v.reshape(m, v.shape[1], -1)
         best = vh.argmax(axis=-1)
         vmax = np.take_along_axis(vh, best[..., None], axis=-1)[..., 0]
-        if secondary is None:  # all zero
+        if secondary is None:
             smax = np.zeros(vmax.shape, dtype=np.float32)
         else:
             s = np.where(visible, secondary.reshape(-1)[flat], np.float32(0.0))
@@ -313,10 +343,9 @@ class ViewpointPlanner:
         # sample weighs 1 / (its heading's samples in its cell).
         pos = visible & (v > 0)
         count = np.where(pos, weight[None], 0.0).reshape(m, v.shape[1], -1).sum(axis=-1)
-        best_flat = np.take_along_axis(flat.reshape(m, v.shape[1], -1), best[..., None], axis=-1)
-        d = np.where(pos, start_moves.reshape(-1)[flat], np.float32(np.inf))
-        near = d.reshape(m, v.shape[1], -1).min(axis=-1)
-        return vmax, smax, count, best_flat[..., 0], np.where(pos, flat, -1), near
+        flat = flat.reshape(m, v.shape[1], -1)
+        best_flat = np.take_along_axis(flat, best[..., None], axis=-1)[..., 0]
+        return ConeSweep(vmax, smax, count, best_flat, pos.reshape(flat.shape), flat)
 
     def choose(self, inp: SearchInput, rng: np.random.Generator) -> Viewpoint | None:
         """The next viewpoint; when none would sweep ``min_new_cells`` cells, one that sweeps
@@ -395,21 +424,20 @@ class ViewpointPlanner:
                     break
                 if best[0][2] <= low[idx[0]]:
                     break
-            vmax, smax, count, best_flat, _, near = self.sweep(
-                node_cells[idx], value, cone_secondary, occupied, res, start_moves
-            )
-            valid = count >= min_cells - 1e-6
+            cone = self.sweep(node_cells[idx], value, cone_secondary, occupied, res)
+            valid = cone.count >= min_cells - 1e-6
             if not valid.any():
                 continue
             mi, hi = np.nonzero(valid)
             moves = moves_all[idx[mi]]
             cost = moves + np.where(moves > 0, 2.0, heading_turns[hi])
-            cost = cost + cfg.anchor_weight * near[mi, hi]
-            level = np.where(vmax[mi, hi] > cfg.prior + _TIE_EPS, vmax[mi, hi], cfg.prior)
-            keys = np.stack([-level, -smax[mi, hi], cost, -count[mi, hi]], axis=1)
+            cost = cost + cfg.anchor_weight * cone.nearest(start_moves, mi, hi)
+            vmax = cone.vmax[mi, hi]
+            level = np.where(vmax > cfg.prior + _TIE_EPS, vmax, cfg.prior)
+            keys = np.stack([-level, -cone.smax[mi, hi], cost, -cone.count[mi, hi]], axis=1)
             j = _lexbest(keys)
             key = tuple(float(x) for x in keys[j])
-            cand = (key, int(idx[mi[j]]), int(hi[j]), int(best_flat[mi[j], hi[j]]))
+            cand = (key, int(idx[mi[j]]), int(hi[j]), int(cone.best_flat[mi[j], hi[j]]))
             if best is None or _better(cand[0], best[0]):
                 best = cand
             if self.random:
@@ -417,20 +445,17 @@ class ViewpointPlanner:
         if best is None:
             return None
         _, i, h, bflat = best
-        vmax, smax, count, _, claimed, _ = self.sweep(
-            node_cells[i : i + 1], value, cone_secondary, occupied, res, start_moves
-        )
-        cl = claimed[0, h].ravel()
-        cl = np.unique(cl[cl >= 0])
+        cone = self.sweep(node_cells[i : i + 1], value, cone_secondary, occupied, res)
+        cl = np.unique(cone.flat[0, h][cone.pos[0, h]])
         node = int(reach[i])
         cols = inp.grid.cols
         return Viewpoint(
             xy=lattice.xy.reshape(-1, 2)[node].copy(),
             heading_rad=2.0 * math.pi * h / cfg.headings,
             route=route_to(lattice, node),
-            value=float(vmax[0, h]),
-            tie_break=float(smax[0, h]),
-            new_cells=int(count[0, h]),
+            value=float(cone.vmax[0, h]),
+            tie_break=float(cone.smax[0, h]),
+            new_cells=int(cone.count[0, h]),
             claimed=cl.astype(np.int64),
             best_cell=(bflat // cols, bflat % cols),
         )
