@@ -265,3 +265,29 @@ def test_the_anchor_is_where_the_cells_lie_not_where_the_robot_stands() -> None:
         plain is not None and plain.moves == 0 and plain.heading_rad == pytest.approx(math.pi / 2)
     )
     assert set(plain.claimed.tolist()) <= set(np.flatnonzero(far).tolist())
+
+
+def test_cones_on_the_grid_and_across_its_edge_agree() -> None:
+    """The cone takes a shortcut when every cone of a batch lies on the grid; padding the
+    grid with unknown space must not change what any cone sees."""
+    rng = np.random.default_rng(3)
+    value = np.where(rng.random(GRID.shape) < 0.5, 0.5, 0.0).astype(np.float32)
+    occupied = rng.random(GRID.shape) < 0.05
+    secondary = rng.random(GRID.shape).astype(np.float32)
+    cells = np.array([[20, 50], [5, 3], [35, 90], [20, 20]])  # the last three near an edge
+    planner = ViewpointPlanner(1.6, 40.0)
+    edge = planner.sweep(cells, value, secondary, occupied, 0.1)
+    pad = 20
+    big = ViewpointPlanner(1.6, 40.0).sweep(
+        cells + pad,
+        np.pad(value, pad),
+        np.pad(secondary, pad),
+        np.pad(occupied, pad, constant_values=True),  # beyond the edge: as if blocked
+        0.1,
+    )
+    for name in ("vmax", "smax", "count"):
+        np.testing.assert_array_equal(getattr(big, name), getattr(edge, name))
+    np.testing.assert_array_equal(big.pos, edge.pos)
+    cols = GRID.cols + 2 * pad
+    r, c = np.divmod(big.flat[big.pos], cols)
+    np.testing.assert_array_equal((r - pad) * GRID.cols + (c - pad), edge.flat[edge.pos])
