@@ -386,10 +386,11 @@ class ViewpointPlanner:
             np.round(np.asarray(wrap_angle(turn * np.arange(cfg.headings) - yaw)) / turn)
         )
         moves_all = hops[reach]
-        # The cost in actions, at least: the moves, two turns on the way, the anchor.
         start_moves = self._start_moves(inp.grid, inp.step_m)
-        # A cone's cells lie within its range of its node: a lower bound of their anchor.
-        near_low = np.maximum(node_start - self.range_m / inp.step_m, 0.0)
+        # The cost in actions, at least: the moves, two turns on the way, the anchor (a cone's
+        # cells lie within its range of the node's cell: their distance from the start is at
+        # least the node's less the range and a cell).
+        near_low = np.maximum(node_start - (self.range_m + res) / inp.step_m, 0.0)
         low = moves_all + np.where(moves_all > 0, 2.0, 0.0) + cfg.anchor_weight * near_low
         # Viewpoints near a cell worth more than ``prior`` (or with a secondary score) may win
         # on value: they are all evaluated; the others only win on cost, nearest first.
