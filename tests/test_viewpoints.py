@@ -17,6 +17,7 @@ from connav.planning.viewpoints import (
     RandomViewpointPlanner,
     SearchConfig,
     SearchInput,
+    Viewpoint,
     ViewpointPlanner,
     cone_table,
     search_values,
@@ -185,12 +186,51 @@ def test_random_planner_is_seeded_and_picks_a_candidate() -> None:
     maps = room([(5, 20), (5, 21), (34, 80), (34, 81)])
     swept = np.ones(GRID.shape, dtype=bool)
     swept[4:7, 19:23] = swept[33:36, 79:83] = False
-    planner = RandomViewpointPlanner(1.6, 40.0, SearchConfig(min_new_cells=1))
-    picks = [planner.choose(make_input(maps, swept), np.random.default_rng(s)) for s in range(8)]
+    cfg = SearchConfig(min_new_cells=1)
+
+    def first_pick(seed: int) -> Viewpoint | None:  # a fresh planner: a new episode
+        return RandomViewpointPlanner(1.6, 40.0, cfg).choose(
+            make_input(maps, swept), np.random.default_rng(seed)
+        )
+
+    picks = [first_pick(s) for s in range(8)]
     assert all(p is not None for p in picks)
-    again = planner.choose(make_input(maps, swept), np.random.default_rng(3))
+    again = first_pick(3)
     assert again is not None and np.allclose(again.xy, picks[3].xy)  # type: ignore[union-attr]
     assert {p.best_cell[1] // 50 for p in picks if p is not None} == {0, 1}  # both patches
+
+
+def test_random_planner_searches_its_region_out_before_the_next() -> None:
+    # Two unswept patches 6 m apart, each two cells: the region drawn first keeps the
+    # search until nothing is left in it, whatever the later draws.
+    maps = room([(5, 20), (5, 21), (34, 80), (34, 81)])
+    swept = np.ones(GRID.shape, dtype=bool)
+    swept[4:7, 19:23] = swept[33:36, 79:83] = False
+    for stay in (True, False):
+        sides = []
+        for seed in range(6):
+            planner = RandomViewpointPlanner(
+                1.6, 40.0, SearchConfig(min_new_cells=1, region_stay=stay)
+            )
+            rng = np.random.default_rng(seed)
+            first = planner.choose(make_input(maps, swept), rng)
+            second = planner.choose(make_input(maps, swept), rng)
+            assert first is not None and second is not None
+            sides.append((first.best_cell[1] // 50, second.best_cell[1] // 50))
+        if stay:
+            assert all(a == b for a, b in sides)
+            # Its region swept, the next one.
+            done = swept.copy()
+            patch = (
+                (slice(4, 7), slice(19, 23))
+                if sides[-1][0] == 0
+                else (slice(33, 36), slice(79, 83))
+            )
+            done[patch] = True
+            nxt = planner.choose(make_input(maps, done), rng)
+            assert nxt is not None and nxt.best_cell[1] // 50 != sides[-1][0]
+        else:
+            assert any(a != b for a, b in sides)  # redrawn each time
 
 
 def test_bad_input_is_refused() -> None:

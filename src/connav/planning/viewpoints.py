@@ -36,7 +36,8 @@ as a drive.
 score) are all evaluated; the others in chunks, cheapest first by a lower bound of their
 cost, until no chunk left can be cheaper than the best candidate so far.
 :class:`RandomViewpointPlanner` (the ``frontier`` baseline of this student) takes the
-candidates of one random region (a ``region_m`` tile) instead.
+candidates of one random region (a ``region_m`` tile) instead, and keeps to that region until
+it holds no candidate (``region_stay``).
 
 Grids are row-major ``(row = y, col = x)`` in the robot's map frame; headings are yaw [rad]
 counter-clockwise from +x.
@@ -82,6 +83,7 @@ class SearchConfig:
     face_moves: str = "always"
     cnn_batch: int = 4  # the student's object map takes its views this many at a time
     region_m: float = 2.0  # the frontier baseline's random regions: lattice tiles this wide
+    region_stay: bool = True  # the frontier baseline searches its region out before the next
 
     def __post_init__(self) -> None:
         if not 0.0 < self.prior < 1.0:
@@ -277,6 +279,7 @@ class ViewpointPlanner:
         self.config = config or SearchConfig()
         self._start_key: tuple[GridSpec, float] | None = None
         self._start_cache = np.zeros((0, 0), dtype=np.float32)
+        self._region: tuple[int, int] | None = None  # the frontier baseline's current region
 
     # ------------------------------------------------------------------ evaluation
     def _start_moves(self, grid: GridSpec, step_m: float) -> np.ndarray:
@@ -403,9 +406,14 @@ class ViewpointPlanner:
             # The frontier baseline: the nodes of one random region (a tile of
             # ``region_m``) that holds a candidate, chosen among by cost as below.
             tile = np.floor(lattice.xy.reshape(-1, 2)[reach] / cfg.region_m).astype(np.int64)
-            _, tile_id = np.unique(tile, axis=0, return_inverse=True)
+            tiles, tile_id = np.unique(tile, axis=0, return_inverse=True)
             tile_id = tile_id.ravel()
-            chunks = [np.flatnonzero(tile_id == t) for t in rng.permutation(tile_id.max() + 1)]
+            order = rng.permutation(len(tiles))
+            if cfg.region_stay and self._region is not None:
+                # The region drawn last comes first while it still holds a candidate.
+                here = np.flatnonzero((tiles == np.array(self._region)).all(axis=1))
+                order = np.concatenate([here, order[order != here[0]]]) if len(here) else order
+            chunks = [np.flatnonzero(tile_id == t) for t in order]
             n_top = len(chunks)  # no early stop: each region is tried in turn
         else:
             rest = np.flatnonzero(~high)
@@ -446,6 +454,9 @@ class ViewpointPlanner:
         if best is None:
             return None
         _, i, h, bflat = best
+        if self.random:
+            t = np.floor(lattice.xy.reshape(-1, 2)[reach[i]] / cfg.region_m).astype(np.int64)
+            self._region = (int(t[0]), int(t[1]))
         cone = self.sweep(node_cells[i : i + 1], value, cone_secondary, occupied, res)
         cl = np.unique(cone.flat[0, h][cone.pos[0, h]])
         node = int(reach[i])
@@ -466,7 +477,10 @@ class RandomViewpointPlanner(ViewpointPlanner):
     """The ``frontier`` baseline of the search student, as the paper's picks a random
     frontier region: a uniformly random region (a ``region_m`` tile of the lattice, drawn
     with the episode's ``rng``) among those that hold a candidate, and its best candidate by
-    cost, ignoring the object map."""
+    cost, ignoring the object map. With ``region_stay`` (the default) the region drawn last
+    is kept while it still holds a candidate: a region is searched out before the next is
+    drawn, rather than a new draw sending the robot across the house at every sub-goal. One
+    planner per episode (it remembers its region)."""
 
     random = True
 
