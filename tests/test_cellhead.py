@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +12,7 @@ import torch
 from connav.data.cellhead_data import SampleConfig, block_labels
 from connav.errors import ConnavError
 from connav.perception.cellhead import (
+    DEFAULT_RECORD_FILE,
     CellHead,
     CellHeadConfig,
     CellMatcher,
@@ -17,6 +21,8 @@ from connav.perception.cellhead import (
     load_cell_head,
     train_cell_head,
 )
+
+VALIDATION_HOUSES = {2000, 2001}
 
 
 def test_block_labels_by_hand() -> None:
@@ -51,7 +57,7 @@ def _synthetic_houses(rng: np.random.Generator, c: int = 16) -> list[HouseSample
 
 def test_training_learns_separable_cells_and_is_deterministic() -> None:
     houses = _synthetic_houses(np.random.default_rng(0))
-    hc = CellHeadConfig(in_dim=16, hidden_dim=32, out_dim=8, backbone="synthetic")
+    hc = CellHeadConfig(in_dim=16, hidden_dim=32, out_dim=8, backbone="synthetic", colour_bins=0)
     tc = TrainConfig(steps=300, views_per_step=16, lr=3e-3, seed=1)
     head = train_cell_head(houses, tc, hc)
     h = houses[0]
@@ -69,7 +75,7 @@ def test_training_learns_separable_cells_and_is_deterministic() -> None:
 
 
 def test_save_load_round_trip(tmp_path) -> None:
-    head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=4, backbone="x"))
+    head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=4, backbone="x", colour_bins=0))
     head.meta = {"seeds": [1, 2]}
     path = tmp_path / "h.pt"
     head.save(path)
@@ -94,11 +100,61 @@ def test_bad_weight_files(tmp_path) -> None:
 
 
 def test_wrong_shapes_are_refused() -> None:
-    head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=4))
+    head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=4, colour_bins=0))
     with pytest.raises(ValueError, match=r"\(N, 16, h, w\)"):
         head.cell_codes(np.zeros((2, 15, 2, 2)))
     with pytest.raises(ValueError, match="length 4"):
         head.scores(np.zeros(3), np.zeros((1, 2, 2, 4)))
+
+
+def test_colour_separates_what_the_features_cannot() -> None:
+    # Two targets whose cells carry the same features and differ only in their colour
+    # histograms (one bin each): a head without colour cannot tell them apart, one with can.
+    rng = np.random.default_rng(0)
+    c, bins, k = 8, 4, 2
+    houses = []
+    for _ in range(2):
+        lab = rng.integers(-1, k, size=(40, 2, 2)).astype(np.int16)
+        feat = np.where(lab[..., None] >= 0, 1.0, -1.0) * np.ones(c) + 0.1 * rng.normal(
+            size=(*lab.shape, c)
+        )
+        col = np.zeros((*lab.shape, bins))
+        col[..., 0] = lab == 0
+        col[..., 1] = lab == 1
+        col[..., 3] = lab < 0
+        tfeat = np.ones((1, k, c))
+        tcol = np.eye(bins)[None, :k]
+        houses.append(
+            HouseSamples(
+                tfeat.astype(np.float16),
+                {4: feat.transpose(0, 3, 1, 2).astype(np.float16)},
+                {4: lab},
+                tcol.astype(np.float16),
+                {4: col.astype(np.float16)},
+            )
+        )
+    tc = TrainConfig(steps=300, views_per_step=16, lr=3e-3, seed=1)
+    h = houses[0]
+    fm, lab = h.cells[4].astype(np.float32), h.labels[4]
+    pos = lab >= 0
+    accuracy = {}
+    for use in (0, bins):
+        hc = CellHeadConfig(in_dim=c, hidden_dim=16, out_dim=8, backbone="x", colour_bins=use)
+        head = train_cell_head(houses, tc, hc)
+        cols = h.colours[4].astype(np.float32) if use else None
+        tcols = h.target_colours[0].astype(np.float32) if use else None  # type: ignore[index]
+        codes = head.cell_codes(fm, cols)
+        tcodes = head.target_code(h.target_features[0].astype(np.float32)[:, :, None, None], tcols)
+        scores = np.stack([head.scores(t, codes) for t in tcodes], axis=-1)
+        accuracy[use] = float(np.mean(scores[pos].argmax(axis=1) == lab[pos]))
+    assert accuracy[bins] > 0.95 and accuracy[0] < 0.75
+    with pytest.raises(ValueError, match="colour histograms"):
+        head.cell_codes(fm)
+    with pytest.raises(ConnavError, match="colour"):
+        bare = [HouseSamples(x.target_features, x.cells, x.labels) for x in houses]
+        train_cell_head(
+            bare, tc, CellHeadConfig(in_dim=c, hidden_dim=16, out_dim=8, colour_bins=bins)
+        )
 
 
 def test_shipped_head_was_trained_on_other_houses() -> None:
@@ -106,6 +162,40 @@ def test_shipped_head_was_trained_on_other_houses() -> None:
     assert head.config.backbone == "efficientnet_lite0"
     seeds = set(head.meta["seeds"])
     assert seeds and not seeds & set(range(8)), "the evaluated houses 0-7 must stay unseen"
+    assert not seeds & VALIDATION_HOUSES, "the validation houses must stay unseen"
+
+
+def test_shipped_head_has_its_training_record_beside_it() -> None:
+    from importlib import resources
+
+    ref = resources.files("connav.perception").joinpath("weights", DEFAULT_RECORD_FILE)
+    record = json.loads(ref.read_text())
+    head = load_cell_head()
+    assert record["seeds"] == head.meta["seeds"]
+    assert record == head.meta["record"]  # the file and the weights tell the same story
+    assert record["head"] == dataclasses.asdict(head.config)
+    assert record["sample"]["variants"] >= 1 and record["train"]["steps"] >= 1
+    val = record["validation"]
+    assert val["house"] in VALIDATION_HOUSES and val["targets"] >= 20
+    assert 0.0 <= val["within_1m_start"] <= 1.0 and 0.0 <= val["within_1m_start_goal"] <= 1.0
+    bins = record["reliability"]["bins"]
+    assert record["reliability"]["house"] in VALIDATION_HOUSES and set(bins) == {"128", "224"}
+    for rows in bins.values():
+        assert sum(r["pairs"] for r in rows) > 1000
+        assert all(0.0 <= r["observed"] <= 1.0 for r in rows)
+
+
+def test_training_refuses_the_validation_houses(tmp_path) -> None:
+    from connav.eval.head_training import train_and_record
+
+    for seeds, match in (([1000, 2000], "validation"), ([2001], "validation")):
+        with pytest.raises(ConnavError, match=match):
+            train_and_record(
+                tmp_path / "h.pt", seeds, SampleConfig(), TrainConfig(), tmp_path / "cache"
+            )
+    with pytest.raises(ConnavError, match=r"\.pt"):
+        train_and_record(tmp_path / "h.bin", [1000], SampleConfig(), TrainConfig(), tmp_path)
+    assert not list(tmp_path.iterdir())  # nothing written
 
 
 def test_matcher_refuses_a_head_of_another_backbone() -> None:

@@ -225,48 +225,47 @@ def retrieval(
 
 @head_app.command("train")
 def head_train(
-    out: Annotated[Path, typer.Option(help="Weights file to write (.pt).")],
-    seeds: Annotated[str, typer.Option(help="Training house seeds.")] = "1000-1011",
+    out: Annotated[Path, typer.Option(help="Weights file to write (.pt; its record: .json).")],
+    seeds: Annotated[str, typer.Option(help="Training house seeds.")] = "1000-1023",
     views: Annotated[int, typer.Option(help="Views rendered per house.")] = 300,
+    variants: Annotated[int, typer.Option(help="Close-ups per target.")] = 6,
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     cache: Annotated[Path, typer.Option(help="Folder caching each house's features.")] = Path(
         "out/head_cache"
     ),
+    validate: Annotated[
+        bool, typer.Option(help="Measure the validation house into the record.")
+    ] = True,
 ) -> None:
-    """Train the per-cell head on renders of generated houses (reproduces the shipped one with
-    the defaults; never train on the seeds you evaluate)."""
-    from connav.data.cellhead_data import SampleConfig, cached_house_samples
-    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
-    from connav.perception.cellhead import TrainConfig, train_cell_head
+    """Train the per-cell head on renders of generated houses and write its training record
+    beside it (reproduces the shipped one with the defaults; never train on the seeds you
+    evaluate)."""
+    from connav.data.cellhead_data import SampleConfig
+    from connav.eval.head_training import train_and_record
+    from connav.perception.cellhead import TrainConfig
 
     try:
         seed_list = parse_seeds(seeds)
-        if views < 1 or steps < 1:
-            raise ConnavError("--views and --steps must be at least 1")
-        if out.suffix != ".pt":
-            raise ConnavError(f"--out must be a .pt file, got {out}")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
-        backbone = make_backbone(DEFAULT_BACKBONE)
-        houses = cached_house_samples(
+        if views < 1 or steps < 1 or variants < 1:
+            raise ConnavError("--views, --variants and --steps must be at least 1")
+        record = train_and_record(
+            out,
             seed_list,
-            backbone,
+            SampleConfig(views=views, variants=variants),
+            TrainConfig(steps=steps, seed=seed),
             cache,
-            cfg=SampleConfig(views=views),
-            progress=lambda s: typer.echo(f"house {s}: {time.perf_counter() - t0:.0f} s", err=True),
+            validate=validate,
+            progress=lambda m: typer.echo(m, err=True),
         )
-        t1 = time.perf_counter()
-        head = train_cell_head(houses, TrainConfig(steps=steps, seed=seed))
-        head.meta["seeds"] = seed_list
-        head.meta["views_per_house"] = views
-        head.save(out)
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(
-        f"wrote {out}: {len(seed_list)} houses, {steps} steps "
-        f"(samples {t1 - t0:.0f} s, training {time.perf_counter() - t1:.0f} s)"
+        f"wrote {out} and {out.with_suffix('.json')}: {len(seed_list)} houses, {steps} steps "
+        f"(samples {record['samples_s']:.0f} s, training {record['training_s']:.0f} s)"
     )
+    if "validation" in record:
+        typer.echo(json.dumps(record["validation"]))
 
 
 @head_app.command("eval")
@@ -280,6 +279,9 @@ def head_eval(
     ] = "tour",
     weights: Annotated[Path | None, typer.Option(help="Head weights (default: shipped).")] = None,
     control: Annotated[bool, typer.Option(help="Also run the target-erased control.")] = True,
+    scenario: Annotated[
+        str, typer.Option(help="episodes: start | start_goal | both (one row each).")
+    ] = "start",
 ) -> None:
     """Object-map figures (AUC, best cell within 1 m, erased control) on teacher trajectories."""
     import dataclasses
@@ -293,6 +295,9 @@ def head_eval(
     try:
         if trajectory not in ("tour", "episodes"):
             raise ConnavError(f"unknown trajectory {trajectory!r} (known: tour, episodes)")
+        scenarios = ["start", "start_goal"] if scenario == "both" else [scenario]
+        if scenarios[0] not in ("start", "start_goal"):
+            raise ConnavError(f"unknown scenario {scenario!r} (known: start, start_goal, both)")
         world = WorldConfig()
         world = dataclasses.replace(
             world,
@@ -302,19 +307,27 @@ def head_eval(
         ids = [o.id for o in scene.targets][: targets or None]
         backbone = make_backbone(DEFAULT_BACKBONE)
         matcher = CellMatcher(backbone, load_cell_head(weights))
+        row = {"house": house, "camera_px": camera_px, "trajectory": trajectory}
         if trajectory == "tour":
-            scores = evaluate_tour_maps(
+            for sc in evaluate_tour_maps(
                 scene, matcher, seed, world, target_ids=ids, control=control
-            )
+            ):
+                typer.echo(json.dumps({**row, **sc.summary()}))
         else:
-            scores = evaluate_object_maps(
-                scene, backbone, seed, world, target_ids=ids, control=control, matcher=matcher
-            )
+            for name in scenarios:
+                for sc in evaluate_object_maps(
+                    scene,
+                    backbone,
+                    seed,
+                    world,
+                    target_ids=ids,
+                    control=control,
+                    matcher=matcher,
+                    scenario=name,
+                ):
+                    typer.echo(json.dumps({**row, "scenario": name, **sc.summary()}))
     except (ConnavError, OSError) as exc:
         _fail(exc)
-    for sc in scores:
-        row = {"house": house, "camera_px": camera_px, "trajectory": trajectory}
-        typer.echo(json.dumps({**row, **sc.summary()}))
 
 
 @history_app.command("record")

@@ -9,7 +9,7 @@ image: the target whose pixels cover at least ``min_fraction`` of the cell's blo
 when targets cover less than ``max_background_fraction``, otherwise ambiguous.
 
 Use houses of other seeds than those you evaluate on: the package's head is trained on seeds
-1000–1011 (see ``docs/object_map.md``) and evaluated on 0–7.
+1000–1023 (see ``docs/object_map.md``), validated on 2000–2001 and evaluated on 0–7.
 """
 
 from __future__ import annotations
@@ -30,16 +30,20 @@ from connav.fileio import atomic_write_many
 from connav.geometry import SE2
 from connav.perception.backbones import Backbone
 from connav.perception.cellhead import HouseSamples
+from connav.perception.colour import block_edges, cell_histograms, centre_histograms
 from connav.world.houses import generate_house
 from connav.world.navgrid import NavGrid
 from connav.world.render import Renderer
 from connav.world.targets import target_images
 
+#: What a cached house holds (2: colour histograms beside the features); part of its key.
+_VERSION = 2
+
 
 @dataclass(frozen=True)
 class SampleConfig:
     views: int = 300
-    variants: int = 2
+    variants: int = 6
     sizes: tuple[int, ...] = (128, 224)
     aimed_fraction: float = 0.8
     min_range_m: float = 0.5
@@ -55,9 +59,7 @@ def block_labels(
     """``(h, w)`` int16 labels of one ``(H, W)`` object-id image split into ``h × w`` blocks:
     index into ``target_ids``, ``-1`` background, ``-2`` ambiguous."""
     hh, ww = object_id.shape
-    rows = np.searchsorted(np.linspace(0, hh, h + 1).round()[1:-1], np.arange(hh), side="right")
-    cols = np.searchsorted(np.linspace(0, ww, w + 1).round()[1:-1], np.arange(ww), side="right")
-    block = (rows[:, None] * w + cols[None, :]).ravel()
+    block = (block_edges(hh, h)[:, None] * w + block_edges(ww, w)[None, :]).ravel()
     lookup = {int(t): i for i, t in enumerate(target_ids)}
     index = np.array([lookup.get(int(o), -1) for o in range(int(object_id.max()) + 1)] or [-1])
     oid = object_id.ravel()
@@ -103,10 +105,11 @@ def house_samples(
     if not targets:
         raise ConnavError(f"house {seed} has no targets")
     target_ids = np.array([o.id for o in targets])
-    feats = []
+    feats, tcols = [], []
     for v in range(cfg.variants):
         _, images = target_images(targets, nav, renderer, seed * 1000 + v, world.target_image)
         feats.append(backbone.feature_map(images).mean(dim=(2, 3)).numpy().astype(np.float16))
+        tcols.append(centre_histograms(images).astype(np.float16))
     rng = np.random.default_rng([seed, 7])
     poses: list[SE2] = []
     while len(poses) < cfg.views:
@@ -117,21 +120,28 @@ def house_samples(
         poses.append(pose if pose is not None else nav.sample_free_pose(rng))
     cells: dict[int, np.ndarray] = {}
     labels: dict[int, np.ndarray] = {}
+    colours: dict[int, np.ndarray] = {}
     for size in cfg.sizes:
         cam = dataclasses.replace(world.camera, width_px=size, height_px=size)
         views = [renderer.render(p, cam) for p in poses]
-        fm = backbone.feature_map(np.stack([v.rgb for v in views]))
+        rgb = np.stack([v.rgb for v in views])
+        fm = backbone.feature_map(rgb)
         h, w = fm.shape[-2:]
         cells[size] = fm.numpy().astype(np.float16)
         labels[size] = np.stack([block_labels(v.object_id, target_ids, h, w, cfg) for v in views])
-    return HouseSamples(np.stack(feats), cells, labels)
+        colours[size] = cell_histograms(rgb, int(h), int(w)).astype(np.float16)
+    return HouseSamples(np.stack(feats), cells, labels, np.stack(tcols), colours)
 
 
 def save_samples(samples: HouseSamples, path: Path) -> None:
     arrays: dict[str, np.ndarray] = {"target_features": samples.target_features}
+    if samples.target_colours is not None:
+        arrays["target_colours"] = samples.target_colours
     for size in samples.cells:
         arrays[f"cells_{size}"] = samples.cells[size]
         arrays[f"labels_{size}"] = samples.labels[size]
+        if size in samples.colours:
+            arrays[f"colours_{size}"] = samples.colours[size]
     buf = io.BytesIO()
     np.savez(buf, **arrays)  # type: ignore[arg-type]
     atomic_write_many({path: buf.getvalue()})
@@ -145,6 +155,8 @@ def load_samples(path: Path) -> HouseSamples:
                 z["target_features"],
                 {s: z[f"cells_{s}"] for s in sizes},
                 {s: z[f"labels_{s}"] for s in sizes},
+                z["target_colours"] if "target_colours" in z.files else None,
+                {s: z[f"colours_{s}"] for s in sizes if f"colours_{s}" in z.files},
             )
     except (OSError, KeyError, ValueError) as exc:
         raise ConnavError(f"training samples {path} are unreadable: {exc}") from exc
@@ -162,7 +174,7 @@ def cached_house_samples(
     cache_dir.mkdir(parents=True, exist_ok=True)
     # The file name carries the settings, so a cache made with others is never reused.
     key = hashlib.sha256(
-        repr((config or WorldConfig(), cfg or SampleConfig(), backbone.name)).encode()
+        repr((config or WorldConfig(), cfg or SampleConfig(), backbone.name, _VERSION)).encode()
     ).hexdigest()[:10]
     out = []
     for seed in seeds:

@@ -28,6 +28,7 @@ from connav.data.tour import TourConfig, teacher_tour
 from connav.geometry import SE2
 from connav.mapping.object_map import (
     COSINE_MAP_CONFIG,
+    TEACHER_MAP_CONFIG,
     ObjectMap,
     ObjectMapConfig,
     ViewGeometry,
@@ -98,15 +99,16 @@ def evaluate_object_maps(
     control: bool = True,
     matcher: CellMatcher | None = None,
     cosine_map_config: ObjectMapConfig | None = None,
+    scenario: str = "start",
 ) -> list[MapScore]:
     """Score each (estimator, similarity) of ``configs``; similarity ``learned`` is the
     backbone's cosine, ``head`` the cell head's logits (``matcher``, default: the shipped head),
-    ``oracle`` ground truth. Head scores are mapped with ``map_config`` (default: the default
-    ``ObjectMapConfig``), the others with ``cosine_map_config`` (``COSINE_MAP_CONFIG``).
-    These are the per-episode teacher trajectories (one start → goal drive each); see
-    :func:`evaluate_tour_maps` for one tour of the house."""
+    ``oracle`` ground truth. Head scores are mapped with ``map_config`` (default: the teacher map's
+    ``TEACHER_MAP_CONFIG``), the others with ``cosine_map_config`` (``COSINE_MAP_CONFIG``).
+    These are the per-episode teacher trajectories of ``scenario`` (one drive each, the
+    histories ``proposed`` asks); see :func:`evaluate_tour_maps` for one tour of the house."""
     cfg = config or WorldConfig()
-    hcfg = map_config or ObjectMapConfig()
+    hcfg = map_config or TEACHER_MAP_CONFIG
     mcfg = cosine_map_config or COSINE_MAP_CONFIG
     configs = tuple(configs)
     if any(sim == "head" for _, sim in configs) and matcher is None:
@@ -120,7 +122,7 @@ def evaluate_object_maps(
     scores = {c: MapScore(*c) for c in configs}
     cam = cfg.camera
     for obj, t_emb, t_code in zip(targets, temb, tcode):
-        ep = make_episode(scene, nav, renderer, obj.id, "start", seed, cfg)
+        ep = make_episode(scene, nav, renderer, obj.id, scenario, seed, cfg)
         poses = [SE2(*p) for p in ep.teacher_path]
         views = [renderer.render(p, cam) for p in poses]
         rgb = np.stack([v.rgb for v in views])
@@ -128,7 +130,7 @@ def evaluate_object_maps(
         oid = np.stack([v.object_id for v in views])
         fm = backbone.feature_map(rgb)
         emb = _unit_gap(fm)
-        head_sims = _head_sims(matcher, t_code, fm)
+        head_sims = _head_sims(matcher, t_code, fm, rgb)
         frac = oracle_view_similarity(np.where(depth <= 3.2, oid, -1), obj.id)
         labels = frac >= 0.003
         sims = {
@@ -149,8 +151,8 @@ def evaluate_object_maps(
             erased_sims = {
                 ("paper", "learned"): view_similarity(t_emb, _unit_gap(hfm)),
                 ("bearing", "learned"): cell_similarity(t_emb, hfm),
-                ("paper", "head"): _head_sims(matcher, t_code, hfm),
-                ("bearing", "head"): _head_sims(matcher, t_code, hfm),
+                ("paper", "head"): _head_sims(matcher, t_code, hfm, hrgb),
+                ("bearing", "head"): _head_sims(matcher, t_code, hfm, hrgb),
             }
         for key, score in scores.items():
             s = sims[key]
@@ -209,10 +211,12 @@ def _unit_gap(fm: torch.Tensor) -> np.ndarray:
     return torch.nn.functional.normalize(fm.mean(dim=(2, 3)), dim=1).numpy()
 
 
-def _head_sims(matcher: CellMatcher | None, t_code: np.ndarray, fm: torch.Tensor) -> np.ndarray:
+def _head_sims(
+    matcher: CellMatcher | None, t_code: np.ndarray, fm: torch.Tensor, rgb: np.ndarray
+) -> np.ndarray:
     if matcher is None:
         return np.zeros((len(fm), *fm.shape[-2:]), dtype=np.float32)
-    return matcher.scores(t_code, matcher.head.cell_codes(fm))
+    return matcher.scores(t_code, matcher.view_codes_of(fm, rgb))
 
 
 def _best_error(
@@ -254,7 +258,7 @@ def evaluate_tour_maps(
     others are unchanged by erasing it); ``control_targets`` limits it to the first N targets
     the tour sees."""
     cfg = config or WorldConfig()
-    hcfg = map_config or ObjectMapConfig()
+    hcfg = map_config or TEACHER_MAP_CONFIG
     mcfg = cosine_map_config or COSINE_MAP_CONFIG
     backbone = matcher.backbone
     renderer = Renderer(scene)
@@ -264,13 +268,14 @@ def evaluate_tour_maps(
     views = [renderer.render(p, cam) for p in poses]
     depth = np.stack([v.depth_m for v in views])
     oid = np.stack([v.object_id for v in views])
-    fm = backbone.feature_map(np.stack([v.rgb for v in views]))
+    rgb = np.stack([v.rgb for v in views])
+    fm = backbone.feature_map(rgb)
     emb = _unit_gap(fm)
-    codes = matcher.head.cell_codes(fm)
+    codes = matcher.view_codes_of(fm, rgb)
     targets = [o for o in scene.targets if target_ids is None or o.id in target_ids]
     _, timgs = target_images(targets, nav, renderer, seed, cfg.target_image)
     tfm = backbone.feature_map(timgs)
-    temb, tcode = _unit_gap(tfm), matcher.head.target_code(tfm)
+    temb, tcode = _unit_gap(tfm), matcher.target_codes_of(tfm, timgs)
     configs = tuple(configs)
     scores = {c: MapScore(*c) for c in configs}
     near = np.where(depth <= 3.2, oid, -1)
@@ -304,10 +309,11 @@ def evaluate_tour_maps(
             hidden = [renderer.render(poses[i], cam, hide_object=obj.id) for i in shows]
             erased_depth = depth.copy()
             erased_depth[shows] = np.stack([v.depth_m for v in hidden])
+            hrgb = np.stack([v.rgb for v in hidden])
             hfm = fm.clone()
-            hfm[shows] = backbone.feature_map(np.stack([v.rgb for v in hidden]))
+            hfm[shows] = backbone.feature_map(hrgb)
             hcodes = codes.copy()
-            hcodes[shows] = matcher.head.cell_codes(hfm[shows])
+            hcodes[shows] = matcher.view_codes_of(hfm[shows], hrgb)
             erased = {
                 ("paper", "learned"): view_similarity(t_emb, _unit_gap(hfm)),
                 ("bearing", "learned"): cell_similarity(t_emb, hfm),

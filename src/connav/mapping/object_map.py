@@ -60,6 +60,11 @@ class ObjectMapConfig:
     free_evidence: float = 0.3
 
 
+#: The teacher's map, which a proxy serves: one drive's 224 px views, each cell seen by a few.
+#: A view's cell counts as evidence from a head score of 6 (the student's own 128 px map, with
+#: many views per cell, from 4): chosen on the validation houses, ``docs/object_map.md``.
+TEACHER_MAP_CONFIG = ObjectMapConfig(logit_offset=6.0)
+
 #: The map settings for cosine similarities (the paper's, and the untrained ``learned`` and
 #: ``oracle`` ablations): per-query z-scores.
 COSINE_MAP_CONFIG = ObjectMapConfig(calibration="zscore", cap=4.0, negative_cap=4.0)

@@ -13,11 +13,14 @@ from connav.errors import ConnavError
 from connav.fileio import atomic_write_many
 
 
-def save_blob(path: str | Path, fmt: int, blob: dict[str, Any]) -> None:
-    """Write ``{"format": fmt, **blob}`` to ``path`` all at once (no half-written file)."""
+def save_blob(
+    path: str | Path, fmt: int, blob: dict[str, Any], beside: dict[Path, bytes] | None = None
+) -> None:
+    """Write ``{"format": fmt, **blob}`` to ``path`` all at once (no half-written file), with
+    the files of ``beside`` (e.g. a training record) in the same all-or-nothing write."""
     buf = io.BytesIO()
     torch.save({"format": fmt, **blob}, buf)
-    atomic_write_many({Path(path): buf.getvalue()})
+    atomic_write_many({Path(path): buf.getvalue(), **(beside or {})})
 
 
 def load_blob(path: str | Path, what: str, fmt: int) -> dict[str, Any]:

@@ -1,28 +1,36 @@
 """A small per-cell embedding head on a frozen backbone: *where* in a view is the target?
 
 The backbone's last-block feature map has one 1280-d vector per image cell (4 × 4 at 128 px,
-7 × 7 at 224 px for EfficientNet-Lite0). Two small MLP towers (1280 → 256 → 128, ReLU) map
+7 × 7 at 224 px for EfficientNet-Lite0). Two small MLP towers (1280 + 28 → 256 → 128, ReLU)
+map
 
-* each **view cell** to a unit vector ``c`` (``CellHead.cell_codes``), and
-* the **target image** (its globally average-pooled features) to a unit vector ``t``
-  (``CellHead.target_code``),
+* each **view cell** — its features and the colour histogram of the image block under it
+  (``connav.perception.colour``) — to a unit vector ``c`` (``CellHead.cell_codes``), and
+* the **target image** — its globally average-pooled features and the colour histogram of
+  its centre — to a unit vector ``t`` (``CellHead.target_code``),
 
 and a cell's score is the logit ``scale · ⟨c, t⟩ − bias``: trained so that
 ``softmax([scores of all targets…, 0])`` classifies a cell as showing one of a house's targets
 or the background. The score of one target alone is therefore the log-odds of "this cell shows
 the target" against "this cell shows background".
 
+ImageNet features are trained to ignore colour, and look-alikes in a house differ mostly by
+it (a magenta chair, a navy chair): the histograms enter each tower's first layer times
+``colour_scale`` (``colour_bins`` 0: features only, the first shipped head's design).
+
 Training (:func:`train_cell_head`) uses only renders of houses of *other* seeds than those
-evaluated (see ``connav.data.cellhead_data`` and ``connav train-head``); the backbone stays
-frozen, so features are computed once and training takes about a minute on 2 cores. The
-weights the package ships are loaded by :func:`load_cell_head` with no argument.
+evaluated (see ``connav.data.cellhead_data`` and ``connav head train``); the backbone stays
+frozen, so features are computed once and cached. The weights the package ships are loaded
+by :func:`load_cell_head` with no argument; their training record lies beside them
+(``DEFAULT_RECORD_FILE``).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -34,23 +42,29 @@ from torch import nn
 
 from connav.errors import ConnavError
 from connav.perception.blobs import load_blob, save_blob
+from connav.perception.colour import COLOUR_BINS, cell_histograms, centre_histograms
 
-#: The file the package ships, trained for the default backbone.
+#: The file the package ships, trained for the default backbone, and its training record.
 DEFAULT_HEAD_FILE = "cell_head_efficientnet_lite0.pt"
+DEFAULT_RECORD_FILE = "cell_head_efficientnet_lite0.json"
 _FORMAT = 1
 
 
 @dataclass(frozen=True)
 class CellHeadConfig:
-    in_dim: int = 1280
+    in_dim: int = 1280  # backbone channels
     hidden_dim: int = 256
     out_dim: int = 128
     backbone: str = "efficientnet_lite0"
+    colour_bins: int = COLOUR_BINS  # 0: no colour input
+    colour_scale: float = 16.0  # the histograms' weight against the features at the input
 
 
 def _tower(cfg: CellHeadConfig) -> nn.Sequential:
     return nn.Sequential(
-        nn.Linear(cfg.in_dim, cfg.hidden_dim), nn.ReLU(), nn.Linear(cfg.hidden_dim, cfg.out_dim)
+        nn.Linear(cfg.in_dim + cfg.colour_bins, cfg.hidden_dim),
+        nn.ReLU(),
+        nn.Linear(cfg.hidden_dim, cfg.out_dim),
     )
 
 
@@ -66,20 +80,49 @@ class CellHead(nn.Module):
         self.bias = nn.Parameter(torch.tensor(5.0))
         self.meta: dict[str, Any] = {}  # how it was trained, saved with the weights
 
-    def _codes_of(self, tower: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    def _codes_of(
+        self, tower: nn.Module, x: torch.Tensor, colours: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Unit codes of features ``(..., in_dim)`` and their histograms ``(..., bins)``."""
+        if self.config.colour_bins:
+            assert colours is not None
+            x = torch.cat([x, colours * self.config.colour_scale], dim=-1)
         return F.normalize(tower(x), dim=-1)
 
-    def cell_codes(self, feature_maps: torch.Tensor | np.ndarray) -> np.ndarray:
-        """``(N, C, h, w)`` backbone feature maps → ``(N, h, w, D)`` float32 unit codes."""
+    def cell_codes(
+        self, feature_maps: torch.Tensor | np.ndarray, colours: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``(N, C, h, w)`` backbone feature maps (and, for a head with ``colour_bins``, the
+        ``(N, h, w, bins)`` histograms of their cells' image blocks) → ``(N, h, w, D)``
+        float32 unit codes."""
         fm = self._check(feature_maps, 4, "feature maps")
+        col = self._colours(colours, (fm.shape[0], fm.shape[2], fm.shape[3]), "cell")
         with torch.inference_mode():
-            return self._codes_of(self.cell, fm.permute(0, 2, 3, 1)).numpy().astype(np.float32)
+            codes = self._codes_of(self.cell, fm.permute(0, 2, 3, 1), col)
+            return codes.numpy().astype(np.float32)
 
-    def target_code(self, feature_maps: torch.Tensor | np.ndarray) -> np.ndarray:
-        """``(N, C, h, w)`` feature maps of target images → ``(N, D)`` float32 unit codes."""
+    def target_code(
+        self, feature_maps: torch.Tensor | np.ndarray, colours: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``(N, C, h, w)`` feature maps of target images (and ``(N, bins)`` histograms of
+        their centres) → ``(N, D)`` float32 unit codes."""
         fm = self._check(feature_maps, 4, "feature maps")
+        col = self._colours(colours, (fm.shape[0],), "target")
         with torch.inference_mode():
-            return self._codes_of(self.target, fm.mean(dim=(2, 3))).numpy().astype(np.float32)
+            codes = self._codes_of(self.target, fm.mean(dim=(2, 3)), col)
+            return codes.numpy().astype(np.float32)
+
+    def _colours(
+        self, colours: np.ndarray | None, lead: tuple[int, ...], what: str
+    ) -> torch.Tensor | None:
+        bins = self.config.colour_bins
+        if not bins:
+            return None
+        want = (*lead, bins)
+        if colours is None or tuple(np.shape(colours)) != want:
+            got = None if colours is None else tuple(np.shape(colours))
+            raise ValueError(f"this head needs {what} colour histograms of shape {want}, got {got}")
+        return torch.as_tensor(np.asarray(colours, dtype=np.float32))
 
     def scores(self, target_code: np.ndarray, cell_codes: np.ndarray) -> np.ndarray:
         """``(N, h, w)`` float32 logits of one target code ``(D,)`` against cell codes
@@ -102,7 +145,13 @@ class CellHead(nn.Module):
         return t
 
     # ------------------------------------------------------------------ files
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path, record: dict[str, Any] | None = None) -> None:
+        """Write the weights (float16) and ``meta``; with ``record``, also a JSON training
+        record beside them (``path`` with the suffix ``.json``), in one all-or-nothing write."""
+        beside = None
+        if record is not None:
+            text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+            beside = {Path(path).with_suffix(".json"): text.encode()}
         save_blob(
             path,
             _FORMAT,
@@ -113,6 +162,7 @@ class CellHead(nn.Module):
                     k: v.detach().to(torch.float16) for k, v in self.state_dict().items()
                 },
             },
+            beside,
         )
 
 
@@ -124,7 +174,9 @@ def load_cell_head(path: str | Path | None = None) -> CellHead:
             return load_cell_head(p)
     blob = load_blob(path, "cell head weights", _FORMAT)
     try:
-        head = CellHead(CellHeadConfig(**blob["config"]))
+        # Files written before the colour input have none.
+        config = {"colour_bins": 0, **blob["config"]}
+        head = CellHead(CellHeadConfig(**config))
         head.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()}, strict=True)
     except (TypeError, KeyError, RuntimeError) as exc:
         raise ConnavError(f"cell head weights {path} do not fit the head: {exc}") from exc
@@ -141,11 +193,16 @@ class HouseSamples:
     from ``V`` different close-up viewpoints. ``cells[size]``: ``(N, C, h, w)`` view feature
     maps (float16) at that image size; ``labels[size]``: ``(N, h, w)`` int16, the target index
     a cell shows, ``-1`` background, ``-2`` ambiguous (left out of the loss).
+    ``target_colours`` ``(V, K, bins)`` and ``colours[size]`` ``(N, h, w, bins)``: the colour
+    histograms of the close-ups' centres and of the views' cells (a head with
+    ``colour_bins`` needs them).
     """
 
     target_features: np.ndarray
     cells: dict[int, np.ndarray]
     labels: dict[int, np.ndarray]
+    target_colours: np.ndarray | None = None
+    colours: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -172,6 +229,9 @@ def train_cell_head(
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(int(rng.integers(2**31)))
     head = CellHead(head_config)
+    bins = head.config.colour_bins
+    if bins and any(h.target_colours is None or set(h.colours) != set(h.cells) for h in houses):
+        raise ConnavError("a head with colour input needs the samples' colour histograms")
     head.train()
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
@@ -186,14 +246,22 @@ def train_cell_head(
         fm = torch.from_numpy(house.cells[size][idx].astype(np.float32))
         lab = torch.from_numpy(house.labels[size][idx].astype(np.int64)).reshape(-1)
         cells = fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1])
+        col = None
+        if bins:
+            col = torch.from_numpy(house.colours[size][idx].astype(np.float32)).reshape(-1, bins)
         keep = lab >= -1
         cells, lab = cells[keep], lab[keep]
         if len(lab) == 0:
             continue
         variant = int(rng.integers(house.target_features.shape[0]))
         tf = torch.from_numpy(house.target_features[variant].astype(np.float32))
-        c = head._codes_of(head.cell, cells)
-        t = head._codes_of(head.target, tf)
+        tcol = None
+        if bins:
+            col = col[keep] if col is not None else None
+            assert house.target_colours is not None
+            tcol = torch.from_numpy(house.target_colours[variant].astype(np.float32))
+        c = head._codes_of(head.cell, cells, col)
+        t = head._codes_of(head.target, tf, tcol)
         logits = head.log_scale.exp() * (c @ t.T) - head.bias
         full = torch.cat([logits, torch.zeros(len(c), 1)], dim=1)
         k = tf.shape[0]
@@ -231,12 +299,33 @@ class CellMatcher:
 
     def target_code(self, images: np.ndarray) -> np.ndarray:
         """``(N, D)`` codes of uint8 RGB target images ``(N, H, W, 3)``."""
-        return self.head.target_code(self.backbone.feature_map(images))
+        return self.target_codes_of(self.backbone.feature_map(images), images)
 
     def view_codes(self, images: np.ndarray) -> np.ndarray:
         """``(N, h, w, D)`` per-cell codes of uint8 RGB views ``(N, H, W, 3)`` (or one view)."""
-        return self.head.cell_codes(self.backbone.feature_map(images))
+        return self.view_codes_of(self.backbone.feature_map(images), images)
+
+    def target_codes_of(self, feature_maps: torch.Tensor, images: np.ndarray) -> np.ndarray:
+        """:meth:`target_code` of images whose backbone features are already computed."""
+        colours = None
+        if self.head.config.colour_bins:
+            colours = centre_histograms(_batch(images))
+        return self.head.target_code(feature_maps, colours)
+
+    def view_codes_of(self, feature_maps: torch.Tensor, images: np.ndarray) -> np.ndarray:
+        """:meth:`view_codes` of views whose backbone features are already computed."""
+        colours = None
+        if self.head.config.colour_bins:
+            h, w = feature_maps.shape[-2:]
+            colours = cell_histograms(_batch(images), int(h), int(w))
+        return self.head.cell_codes(feature_maps, colours)
 
     def scores(self, target_code: np.ndarray, view_codes: np.ndarray) -> np.ndarray:
         """``(N, h, w)`` logits, see :meth:`CellHead.scores`."""
         return self.head.scores(target_code, view_codes)
+
+
+def _batch(images: np.ndarray) -> np.ndarray:
+    """One ``(H, W, 3)`` image as a batch of one; a batch as it is."""
+    a = np.asarray(images)
+    return a[None] if a.ndim == 3 else a

@@ -14,6 +14,7 @@ reply for anything malformed); replies never carry the history's images or embed
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import math
@@ -28,7 +29,12 @@ from connav.errors import ConnavError
 from connav.fileio import atomic_write_many
 from connav.geometry import GridSpec
 from connav.mapping.codec import SparseMap, sparsify
-from connav.mapping.object_map import ObjectMap, ObjectMapConfig, StackedViews
+from connav.mapping.object_map import (
+    TEACHER_MAP_CONFIG,
+    ObjectMap,
+    ObjectMapConfig,
+    StackedViews,
+)
 from connav.perception.cellhead import CellMatcher
 from connav.transfer.localizers import LocalizeResult
 from connav.transfer.messages import (
@@ -88,7 +94,7 @@ class StudentProxy:
         self.top_k = top_k
         xy = history.poses[:, :2]
         self.grid = GridSpec.covering(xy.min(axis=0), xy.max(axis=0), 0.1, margin_m)
-        self.map_config = map_config or ObjectMapConfig()
+        self.map_config = map_config or TEACHER_MAP_CONFIG
         self.codes = self._codes()
         shape = self.codes.shape[1:3]
         om = ObjectMap(self.grid, history.camera, self.map_config)
@@ -108,7 +114,7 @@ class StudentProxy:
         h.update(repr(sorted(self.matcher.head.state_dict().keys())).encode())
         for v in self.matcher.head.state_dict().values():
             h.update(v.numpy().tobytes())
-        h.update(self.matcher.head.config.backbone.encode())
+        h.update(repr(sorted(dataclasses.asdict(self.matcher.head.config).items())).encode())
         self.history.hash_images_into(h)
         return h.hexdigest()[:16]
 
