@@ -204,3 +204,19 @@ def test_matcher_refuses_a_head_of_another_backbone() -> None:
 
     with pytest.raises(ConnavError, match="efficientnet_lite0"):
         CellMatcher(Fake(), load_cell_head())
+
+
+def test_the_shipped_heads_by_name() -> None:
+    from connav.agent import AgentConfig
+    from connav.eval.runner import preset
+
+    assert load_cell_head(name="colour").config.colour_bins > 0
+    first = load_cell_head(name="features")
+    assert first.config.colour_bins == 0 and not set(first.meta["seeds"]) & set(range(8))
+    with pytest.raises(ConnavError, match="unknown cell head"):
+        load_cell_head(name="nope")
+    with pytest.raises(ConnavError, match="cell_head"):
+        AgentConfig(cell_head="nope")
+    # The paper's preset keeps the head its published rows were run with.
+    assert preset("paper").agent.cell_head == "features"
+    assert preset("search").agent.cell_head == "colour"

@@ -36,7 +36,7 @@ from connav.mapping.codec import SparseMap
 from connav.mapping.merge import align, merge_channels, student_from_teacher
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
 from connav.mapping.occupancy import OccupancyMap
-from connav.perception.cellhead import CellMatcher
+from connav.perception.cellhead import DEFAULT_HEAD, SHIPPED_HEADS, CellMatcher
 from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
 from connav.planning.local_planner import LocalPlanner
 from connav.planning.viewpoints import SearchConfig
@@ -66,10 +66,17 @@ class AgentConfig:
     # view. Between look-arounds the robot observes depth only (obstacle map, detector).
     object_map_views: str = "look_around"
     search: SearchConfig = field(default_factory=SearchConfig)  # the "search" student only
+    # The shipped cell head (``connav.perception.cellhead.SHIPPED_HEADS``) of the student's
+    # object map, of the target code it sends, and so of the teacher's answers.
+    cell_head: str = DEFAULT_HEAD
 
     def __post_init__(self) -> None:
         if self.student not in STUDENTS:
             raise ConnavError(f"unknown student {self.student!r} (known: {', '.join(STUDENTS)})")
+        if self.cell_head not in SHIPPED_HEADS:
+            raise ConnavError(
+                f"unknown cell_head {self.cell_head!r} (known: {', '.join(SHIPPED_HEADS)})"
+            )
 
 
 @dataclass

@@ -20,8 +20,9 @@ from connav.data.history import History, record_history
 from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
+from connav.mapping.object_map import TEACHER_MAP_CONFIGS
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
-from connav.perception.cellhead import CellMatcher
+from connav.perception.cellhead import DEFAULT_HEAD, CellMatcher, load_cell_head
 from connav.search_student import SearchStudent
 from connav.transfer.localizers import (
     ANCHORS,
@@ -153,32 +154,51 @@ class EpisodeRunner:
         self.scene = scene
         self.config = config or WorldConfig()
         self.sim = IndoorSim(scene, self.config)
-        self.matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
+        self._backbone = make_backbone(DEFAULT_BACKBONE)
+        self._matchers: dict[str, CellMatcher] = {}
+        self.matcher = self.matcher_for(DEFAULT_HEAD)
         self.image_seed = image_seed
-        self._codes: dict[int, np.ndarray] = {}
-        self._proxies: dict[tuple[int, str, int, int], StudentProxy] = {}
+        self._codes: dict[tuple[str, int], np.ndarray] = {}
+        self._proxies: dict[tuple[int, str, int, int, str], StudentProxy] = {}
         self._episodes: dict[tuple[int, str, int], Episode] = {}
-        self._view_codes: dict[bytes, np.ndarray] | None = {} if view_cache else None
+        # Per cell head: the CNN's codes of views already seen, by a hash of their pixels.
+        self._view_codes: dict[str, dict[bytes, np.ndarray]] | None = {} if view_cache else None
+
+    def matcher_for(self, head: str) -> CellMatcher:
+        """The backbone with the shipped cell head ``head`` (one backbone for all heads)."""
+        if head not in self._matchers:
+            self._matchers[head] = CellMatcher(self._backbone, load_cell_head(name=head))
+        return self._matchers[head]
 
     def teacher_history(self, episode: Episode, camera_px: int) -> History:
         """The teacher's history of an episode, in its own frame (its start pose)."""
         cam = dataclasses.replace(self.config.camera, width_px=camera_px, height_px=camera_px)
         return record_history(self.sim.renderer, episode.teacher_path, cam)
 
-    def proxy(self, episode: Episode, transfer: TransferConfig) -> StudentProxy:
-        """The proxy over the episode's teacher history (built once per episode and camera)."""
-        key = (episode.target_id, episode.scenario, episode.seed, transfer.teacher_camera_px)
+    def proxy(
+        self, episode: Episode, transfer: TransferConfig, head: str = DEFAULT_HEAD
+    ) -> StudentProxy:
+        """The proxy over the episode's teacher history (built once per episode, camera and
+        cell head; the head's teacher-map settings, ``TEACHER_MAP_CONFIGS``)."""
+        key = (episode.target_id, episode.scenario, episode.seed, transfer.teacher_camera_px, head)
         if key not in self._proxies:
             history = self.teacher_history(episode, transfer.teacher_camera_px)
-            self._proxies[key] = StudentProxy(history, self.matcher, top_k=transfer.top_k)
+            self._proxies[key] = StudentProxy(
+                history,
+                self.matcher_for(head),
+                top_k=transfer.top_k,
+                map_config=TEACHER_MAP_CONFIGS[head],
+            )
         return self._proxies[key]
 
-    def configured_proxy(self, episode: Episode, transfer: TransferConfig) -> StudentProxy:
+    def configured_proxy(
+        self, episode: Episode, transfer: TransferConfig, head: str = DEFAULT_HEAD
+    ) -> StudentProxy:
         """The proxy of an episode with the localiser ``transfer`` asks for, as :meth:`run`
         talks to it in process (a fresh synthetic localiser, its random stream seeded by the
         episode; the learned one trained once per proxy). Serve it with
         ``connav.transfer.network.ProxyServer`` to run the same episode over the network."""
-        proxy = self.proxy(episode, transfer)
+        proxy = self.proxy(episode, transfer, head)
         if transfer.localizer == "learned":
             # Trained on the teacher's history once per proxy (the teacher's side).
             if not isinstance(proxy.localizer, LearnedLocalizer):
@@ -230,15 +250,16 @@ class EpisodeRunner:
         if self._view_codes is not None:
             self._view_codes.clear()
 
-    def target_code(self, target_id: int) -> np.ndarray:
+    def target_code(self, target_id: int, head: str = DEFAULT_HEAD) -> np.ndarray:
         """The cell head's code of the target image (what a student would send a proxy)."""
-        if target_id not in self._codes:
+        key = (head, target_id)
+        if key not in self._codes:
             obj = self.scene.object(target_id)
             _, images = target_images(
                 [obj], self.sim.nav, self.sim.renderer, self.image_seed, self.config.target_image
             )
-            self._codes[target_id] = self.matcher.target_code(images)[0]
-        return self._codes[target_id]
+            self._codes[key] = self.matcher_for(head).target_code(images)[0]
+        return self._codes[key]
 
     def run(
         self,
@@ -270,7 +291,9 @@ class EpisodeRunner:
         tcfg = transfer or TransferConfig()
         if method == "proposed":
             if teacher is None:
-                client = TeacherClient(InProcessTransport(self.configured_proxy(episode, tcfg)))
+                client = TeacherClient(
+                    InProcessTransport(self.configured_proxy(episode, tcfg, acfg.cell_head))
+                )
             else:
                 remote = teacher.connect()
                 client = TeacherClient(remote)
@@ -280,13 +303,13 @@ class EpisodeRunner:
         cls = SearchStudent if acfg.student == "search" else Student
         student = cls(
             self.sim,
-            self.target_code(target_id),
-            self.matcher,
+            self.target_code(target_id, acfg.cell_head),
+            self.matcher_for(acfg.cell_head),
             acfg,
             self.config,
             rng,
             client,
-            self._view_codes,
+            None if self._view_codes is None else self._view_codes.setdefault(acfg.cell_head, {}),
         )
         first = self.sim.reset(episode.student_start)
         try:

@@ -138,7 +138,8 @@ def preset(name: str) -> SweepConfig:
     as written; ``search`` = the same grid with the default, detector-aware student
     (``SweepConfig()``)."""
     if name == "paper":
-        return SweepConfig(agent=AgentConfig(student="paper"))
+        # The first cell head (features only), as when the published rows were run.
+        return SweepConfig(agent=AgentConfig(student="paper", cell_head="features"))
     if name == "search":
         return SweepConfig()
     raise ConnavError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")

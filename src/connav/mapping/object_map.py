@@ -64,6 +64,8 @@ class ObjectMapConfig:
 #: A view's cell counts as evidence from a head score of 6 (the student's own 128 px map, with
 #: many views per cell, from 4): chosen on the validation houses, ``docs/object_map.md``.
 TEACHER_MAP_CONFIG = ObjectMapConfig(logit_offset=6.0)
+#: The teacher's map for each shipped cell head (``SHIPPED_HEADS``): the first head's was 4.
+TEACHER_MAP_CONFIGS = {"colour": TEACHER_MAP_CONFIG, "features": ObjectMapConfig()}
 
 #: The map settings for cosine similarities (the paper's, and the untrained ``learned`` and
 #: ``oracle`` ablations): per-query z-scores.

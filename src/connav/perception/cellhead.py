@@ -47,6 +47,13 @@ from connav.perception.colour import COLOUR_BINS, cell_histograms, centre_histog
 #: The file the package ships, trained for the default backbone, and its training record.
 DEFAULT_HEAD_FILE = "cell_head_efficientnet_lite0.pt"
 DEFAULT_RECORD_FILE = "cell_head_efficientnet_lite0.json"
+#: The heads the package ships, by name: ``colour`` (the default) and ``features``, the first
+#: head (features only), which the paper's preset keeps so that its published rows still hold.
+SHIPPED_HEADS = {
+    "colour": DEFAULT_HEAD_FILE,
+    "features": "cell_head_efficientnet_lite0_features.pt",
+}
+DEFAULT_HEAD = "colour"
 _FORMAT = 1
 
 
@@ -166,10 +173,13 @@ class CellHead(nn.Module):
         )
 
 
-def load_cell_head(path: str | Path | None = None) -> CellHead:
-    """Load a head saved by :meth:`CellHead.save`; ``None`` loads the one the package ships."""
+def load_cell_head(path: str | Path | None = None, *, name: str = DEFAULT_HEAD) -> CellHead:
+    """Load a head saved by :meth:`CellHead.save`; ``None`` loads the shipped head ``name``
+    (``SHIPPED_HEADS``)."""
     if path is None:
-        ref = resources.files("connav.perception").joinpath("weights", DEFAULT_HEAD_FILE)
+        if name not in SHIPPED_HEADS:
+            raise ConnavError(f"unknown cell head {name!r} (shipped: {', '.join(SHIPPED_HEADS)})")
+        ref = resources.files("connav.perception").joinpath("weights", SHIPPED_HEADS[name])
         with resources.as_file(ref) as p:
             return load_cell_head(p)
     blob = load_blob(path, "cell head weights", _FORMAT)
