@@ -33,7 +33,7 @@ def setup(house, tmp_path_factory):  # type: ignore[no-untyped-def]
     runner = EpisodeRunner(house.scene, house.config)
     target = house.scene.targets[0].id
     ep = make_episode(house.scene, runner.sim.nav, runner.sim.renderer, target, "start", 0)
-    h = runner.teacher_history(ep, 128)
+    h = runner.teacher_history(ep, 224)  # the teacher's camera (TransferConfig)
     folder = tmp_path_factory.mktemp("hist") / "h"
     write_history(folder, h.poses, h.rgb, h.depth_m, h.camera)
     return runner, target, folder
