@@ -42,8 +42,7 @@ def score_pairs(
     lab = samples.labels[size].reshape(-1)
     keep = lab >= -1
     c = codes.reshape(-1, codes.shape[-1])[keep]
-    scale = float(head.log_scale.detach().exp())
-    scores = scale * (c @ tcodes.T) - float(head.bias.detach())  # (cells, targets)
+    scores = np.stack([head.scores(t, c) for t in tcodes], axis=1)  # (cells, targets)
     shows = lab[keep][:, None] == np.arange(tcodes.shape[0])[None, :]
     return scores.ravel(), shows.ravel()
 

@@ -455,8 +455,7 @@ class ViewpointPlanner:
             return None
         _, i, h, bflat = best
         if self.random:
-            t = np.floor(lattice.xy.reshape(-1, 2)[reach[i]] / cfg.region_m).astype(np.int64)
-            self._region = (int(t[0]), int(t[1]))
+            self._region = (int(tile[i, 0]), int(tile[i, 1]))
         cone = self.sweep(node_cells[i : i + 1], value, cone_secondary, occupied, res)
         cl = np.unique(cone.flat[0, h][cone.pos[0, h]])
         node = int(reach[i])
