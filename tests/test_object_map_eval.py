@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from connav.eval.object_map_eval import auc, evaluate_object_maps, evaluate_tour_maps
+from connav.eval.object_map_eval import MapScore, auc, evaluate_object_maps, evaluate_tour_maps
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import CellMatcher
 
@@ -18,6 +18,22 @@ pytestmark = pytest.mark.slow
 def test_auc_by_hand() -> None:
     assert auc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])) == pytest.approx(0.75)
     assert np.isnan(auc(np.array([0.1, 0.2]), np.array([1, 1])))
+
+
+def test_a_map_claims_only_with_evidence() -> None:
+    score = MapScore("bearing", "head")
+    # (error [m], best log-odds): right and claimed; right but without evidence; claimed far.
+    for best in ((0.4, 3.0), (0.6, -0.3), (2.5, 1.0), (0.9, 0.0)):
+        score.add(best)
+    for best in ((0.5, -0.3), (0.2, 0.7), (4.0, 2.0), (3.0, -1.0)):
+        score.add(best, erased=True)
+    s = score.summary()
+    assert s["targets"] == 4
+    assert s["within_1m"] == pytest.approx(1 / 4)  # only the first: log-odds 0 is no claim
+    assert s["median_error_m"] == pytest.approx(0.75)
+    assert s["within_1m_erased"] == pytest.approx(1 / 4)
+    assert s["claims_erased"] == pytest.approx(2 / 4)
+    assert s["within_1m_erased_argmax"] == pytest.approx(2 / 4)
 
 
 def test_oracle_bearing_map_finds_the_targets(house) -> None:  # type: ignore[no-untyped-def]

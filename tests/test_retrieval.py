@@ -6,8 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from connav.eval.retrieval import evaluate_retrieval, retrieval_ranks
+from connav.eval.retrieval import (
+    evaluate_retrieval,
+    head_similarities,
+    retrieval_ranks,
+    similarity_ranks,
+)
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+from connav.perception.cellhead import CellMatcher
 from connav.world.houses import generate_house
 
 
@@ -24,6 +30,28 @@ def test_ties_count_against_the_query() -> None:
     g = np.array([[1.0, 0.0]])
     assert retrieval_ranks(q, g).tolist() == [0]
     assert retrieval_ranks(np.array([[1.0, 0.0], [1.0, 0.0]]), np.ones((2, 2))).tolist() == [1, 1]
+
+
+def test_similarity_ranks_by_hand() -> None:
+    sim = np.array([[0.9, 0.2, 0.9], [0.5, 0.1, 0.3], [0.0, 0.4, 0.7]])
+    # row 0: own 0.9 tied by 0.9 -> 1; row 1: own 0.1 beaten by 0.5 and 0.3 -> 2; row 2: 0.
+    assert similarity_ranks(sim).tolist() == [1, 2, 0]
+
+
+def test_head_similarity_is_each_gallery_images_best_cell() -> None:
+    # Independent route: the matcher's per-cell logits of each pair, maximised over cells.
+    matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
+    rng = np.random.default_rng(0)
+    queries = rng.integers(0, 256, size=(2, 64, 64, 3), dtype=np.uint8)
+    gallery = rng.integers(0, 256, size=(3, 96, 96, 3), dtype=np.uint8)
+    sim = head_similarities(matcher, queries, gallery)
+    t, c = matcher.target_code(queries), matcher.view_codes(gallery)
+    assert sim.shape == (2, 3) and c.shape[1:3] == (3, 3)
+    for i in range(2):
+        for j in range(3):
+            assert sim[i, j] == pytest.approx(
+                float(matcher.scores(t[i], c[j : j + 1]).max()), abs=1e-4
+            )
 
 
 @pytest.mark.slow

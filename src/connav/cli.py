@@ -197,30 +197,48 @@ def scene_show(
 def retrieval(
     scene_dir: Annotated[Path, typer.Argument(help="Scene folder.")],
     seed: Annotated[int, typer.Option(help="Seed of the viewpoints.")] = 0,
-    size: Annotated[int, typer.Option(help="Close-up image side [px].")] = 224,
+    size: Annotated[int, typer.Option(help="Target image side [px].")] = 224,
+    gallery_size: Annotated[
+        int | None, typer.Option(help="Gallery close-ups' side [px] (default: --size).")
+    ] = None,
+    similarity: Annotated[
+        str, typer.Option(help="'head' (the shipped cell head) or 'cosine' (backbone).")
+    ] = "head",
+    weights: Annotated[Path | None, typer.Option(help="Head weights (default: shipped).")] = None,
 ) -> None:
     """Top-1/top-5 retrieval of each target image among close-ups taken 60–120° round."""
     import dataclasses
 
     from connav.eval.retrieval import evaluate_retrieval
     from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+    from connav.perception.cellhead import CellMatcher, load_cell_head
 
     try:
+        if similarity not in ("head", "cosine"):
+            raise ConnavError(f"unknown similarity {similarity!r} (known: head, cosine)")
+        if min(size, gallery_size or size) < 16:
+            raise ConnavError("--size and --gallery-size must be at least 16 px")
         cfg, scene, renderer, nav = _load_world(scene_dir)
         icfg = dataclasses.replace(cfg.target_image, width_px=size, height_px=size)
+        backbone = make_backbone(DEFAULT_BACKBONE)
         res = evaluate_retrieval(
             scene,
-            make_backbone(DEFAULT_BACKBONE),
+            backbone,
             seed,
             cfg,
             icfg,
             nav=nav,
             renderer=renderer,
             control=True,
+            matcher=CellMatcher(backbone, load_cell_head(weights))
+            if similarity == "head"
+            else None,
+            gallery_px=gallery_size,
         )
     except (ConnavError, OSError) as exc:
         _fail(exc)
-    typer.echo(json.dumps({"backbone": DEFAULT_BACKBONE, "size_px": size, **res.as_dict()}))
+    row = {"backbone": DEFAULT_BACKBONE, "similarity": similarity, "size_px": size}
+    typer.echo(json.dumps({**row, "gallery_px": gallery_size or size, **res.as_dict()}))
 
 
 @head_app.command("train")
@@ -266,6 +284,50 @@ def head_train(
     )
     if "validation" in record:
         typer.echo(json.dumps(record["validation"]))
+
+
+@head_app.command("report")
+def head_report_cmd(
+    houses: Annotated[str, typer.Option(help="Generated house seeds, e.g. 0,3 or 0-2.")] = "0",
+    targets: Annotated[int, typer.Option(help="First N targets for the maps (0: all).")] = 0,
+    measures: Annotated[
+        str, typer.Option(help="Comma-separated: episodes, tour, retrieval.")
+    ] = "episodes,tour,retrieval",
+    weights: Annotated[Path | None, typer.Option(help="Head weights (default: shipped).")] = None,
+    seed: Annotated[int, typer.Option(help="Episode, tour and target-image seed.")] = 0,
+    out: Annotated[Path | None, typer.Option(help="Also write the tables here (.md).")] = None,
+) -> None:
+    """The head's figures with the erased-object control, one command: maps of the
+    per-episode teacher histories (both scenarios) and of a tour, and retrieval with 128 and
+    224 px galleries. Prints one JSON line per row, then the markdown tables."""
+    from connav.eval.head_report import check_measures, head_report, markdown_tables
+    from connav.fileio import atomic_write_many
+    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+    from connav.perception.cellhead import CellMatcher, load_cell_head
+
+    try:
+        seed_list = parse_seeds(houses)
+        chosen = [m.strip() for m in measures.split(",") if m.strip()]
+        check_measures(chosen)
+        if targets < 0:
+            raise ConnavError("--targets must be 0 (all) or more")
+        if out is not None and out.suffix != ".md":
+            raise ConnavError(f"--out must be a markdown file (.md), got {out}")
+        matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE), load_cell_head(weights))
+        rows = []
+        for house in seed_list:
+            for row in head_report(
+                house, matcher, targets, chosen, seed, progress=lambda m: typer.echo(m, err=True)
+            ):
+                typer.echo(json.dumps(row))
+                rows.append(row)
+        tables = markdown_tables(rows)
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_many({out: tables.encode()})
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(tables, nl=False)
 
 
 @head_app.command("eval")

@@ -6,10 +6,16 @@ views. Reported per configuration:
 
 * ``auc`` — mean over targets of the AUC of the per-view similarity for views that show the
   target (≥ 0.3 % of the pixels, within 3.2 m) against views that do not;
-* ``within_1m`` — the fraction of targets whose map's best cell lies within 1 m (horizontal) of
-  the target's centre; ``median_error_m`` the median of that distance;
+* ``within_1m`` — the fraction of targets whose map *claims* the target within 1 m
+  (horizontal) of its centre: the map's best cell lies there and holds evidence for it
+  (log-odds above 0, the prior). A map without evidence anywhere claims nothing: its arg-max
+  is only the cell its views spoke least against, which in a history that starts or ends at
+  the target lies near it by construction. ``median_error_m``: the median distance of the
+  best cell, claimed or not;
 * the control ``within_1m_erased`` — the same with the target erased from every view (the map
-  should then not find it: what it still finds, it finds by the room).
+  should then not find it: what it still finds, it finds by the room); ``claims_erased``, how
+  often such a map claims the target anywhere, and ``within_1m_erased_argmax``, how often its
+  arg-max lies within 1 m all the same.
 """
 
 from __future__ import annotations
@@ -73,18 +79,29 @@ class MapScore:
     errors_m: list[float] = dataclasses.field(default_factory=list)
     errors_erased_m: list[float] = dataclasses.field(default_factory=list)
     aucs: list[float] = dataclasses.field(default_factory=list)
+    # The log-odds of each map's best cell (> 0: the map claims the target there).
+    best_logodds: list[float] = dataclasses.field(default_factory=list)
+    best_logodds_erased: list[float] = dataclasses.field(default_factory=list)
+
+    def add(self, best: tuple[float, float], erased: bool = False) -> None:
+        """One map's ``(error [m], best log-odds)`` (from :func:`_best_error`)."""
+        (self.errors_erased_m if erased else self.errors_m).append(best[0])
+        (self.best_logodds_erased if erased else self.best_logodds).append(best[1])
 
     def summary(self) -> dict[str, float | str | int]:
-        e = np.asarray(self.errors_m)
-        ee = np.asarray(self.errors_erased_m)
+        e, lo = np.asarray(self.errors_m), np.asarray(self.best_logodds)
+        ee, elo = np.asarray(self.errors_erased_m), np.asarray(self.best_logodds_erased)
+        nan = float("nan")
         return {
             "estimator": self.estimator,
             "similarity": self.similarity,
             "targets": len(e),
-            "auc": float(np.nanmean(self.aucs)) if self.aucs else float("nan"),
-            "within_1m": float(np.mean(e <= 1.0)) if len(e) else float("nan"),
-            "median_error_m": float(np.median(e)) if len(e) else float("nan"),
-            "within_1m_erased": float(np.mean(ee <= 1.0)) if len(ee) else float("nan"),
+            "auc": float(np.nanmean(self.aucs)) if self.aucs else nan,
+            "within_1m": float(np.mean((e <= 1.0) & (lo > 0))) if len(e) else nan,
+            "median_error_m": float(np.median(e)) if len(e) else nan,
+            "within_1m_erased": float(np.mean((ee <= 1.0) & (elo > 0))) if len(ee) else nan,
+            "claims_erased": float(np.mean(elo > 0)) if len(ee) else nan,
+            "within_1m_erased_argmax": float(np.mean(ee <= 1.0)) if len(ee) else nan,
         }
 
 
@@ -159,29 +176,13 @@ def evaluate_object_maps(
             kcfg = hcfg if key[1] == "head" else mcfg
             per_view = s if s.ndim == 1 else s.reshape(len(s), -1).max(axis=1)
             score.aucs.append(auc(per_view, labels))
-            score.errors_m.append(
-                _best_error(
-                    nav,
-                    cam,
-                    dataclasses.replace(kcfg, estimator=key[0]),
-                    poses,
-                    depth,
-                    s,
-                    obj.centre,
-                )
-            )
+            kcfg = dataclasses.replace(kcfg, estimator=key[0])
+            score.add(_best_error(nav, cam, kcfg, poses, depth, s, obj.centre))
             if key in erased_sims:
-                score.errors_erased_m.append(
-                    _best_error(
-                        nav,
-                        cam,
-                        dataclasses.replace(kcfg, estimator=key[0]),
-                        poses,
-                        erased_depth,
-                        erased_sims[key],
-                        obj.centre,
-                    )
+                best = _best_error(
+                    nav, cam, kcfg, poses, erased_depth, erased_sims[key], obj.centre
                 )
+                score.add(best, erased=True)
     return list(scores.values())
 
 
@@ -228,15 +229,18 @@ def _best_error(
     sims: np.ndarray,
     centre: np.ndarray,
     geometry: list[ViewGeometry] | None = None,
-) -> float:
+) -> tuple[float, float]:
+    """The map's best cell: its distance from ``centre`` [m] and its log-odds (inf and -inf
+    for a map without views)."""
     om = ObjectMap(nav.grid, camera, mcfg)
     for i, (p, d, s) in enumerate(zip(poses, depth, sims)):
         om.add_view(d, p, s, geometry=None if geometry is None else geometry[i])
     best = om.best_cell()
     if best is None:
-        return float("inf")
+        return float("inf"), float("-inf")
     xy = nav.grid.cell_to_world(np.array([best]))[0]
-    return float(np.hypot(xy[0] - centre[0], xy[1] - centre[1]))
+    logodds = float(om.logodds()[best])
+    return float(np.hypot(xy[0] - centre[0], xy[1] - centre[1])), logodds
 
 
 def evaluate_tour_maps(
@@ -326,14 +330,15 @@ def evaluate_tour_maps(
             per_view = s if s.ndim == 1 else s.reshape(len(s), -1).max(axis=1)
             score.aucs.append(auc(per_view, labels))
             geo = geometry(kcfg, s.shape[1:])
-            score.errors_m.append(_best_error(nav, cam, kcfg, poses, depth, s, obj.centre, geo))
+            score.add(_best_error(nav, cam, kcfg, poses, depth, s, obj.centre, geo))
             if key in erased:
                 om = ObjectMap(nav.grid, cam, kcfg)
                 hw = (s.shape[1], s.shape[2]) if s.ndim == 3 else (1, 1)
                 egeo = list(geo)
                 for i in shows:
                     egeo[i] = om.view_geometry(erased_depth[i], poses[i], hw)
-                score.errors_erased_m.append(
-                    _best_error(nav, cam, kcfg, poses, erased_depth, erased[key], obj.centre, egeo)
+                best = _best_error(
+                    nav, cam, kcfg, poses, erased_depth, erased[key], obj.centre, egeo
                 )
+                score.add(best, erased=True)
     return list(scores.values())

@@ -2,20 +2,24 @@
 targets taken 60–120° further round.
 
 For every target with such a second viewpoint, the target image is the query and the
-round-view close-ups of all those targets are the gallery; similarity is the backbone's
-cosine (dot product of L2-normalised global embeddings). Top-k is the fraction of queries
+round-view close-ups of all those targets are the gallery. Two similarities: the backbone's
+cosine (dot product of L2-normalised global embeddings), and, given a ``CellMatcher``, the
+per-cell head's, as the object map reads it: a gallery image scores the best of its cells'
+logits against the query's code. Top-k is the fraction of queries
 whose own object ranks within the first k (ties count against the query). The control
 erases the object from each target image: what is still retrieved then is the room.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from connav.config import TargetImageConfig, WorldConfig
 from connav.perception.backbones import Backbone
+from connav.perception.cellhead import CellMatcher
 from connav.world.navgrid import NavGrid
 from connav.world.render import Renderer
 from connav.world.scene import Scene
@@ -46,9 +50,24 @@ class RetrievalResult:
 
 def retrieval_ranks(query: np.ndarray, gallery: np.ndarray) -> np.ndarray:
     """Rank of the matching gallery row for each query row (row ``i`` matches row ``i``)."""
-    sim = query @ gallery.T
+    return similarity_ranks(query @ gallery.T)
+
+
+def similarity_ranks(sim: np.ndarray) -> np.ndarray:
+    """Rank of entry ``(i, i)`` within row ``i`` of a ``(Q, Q)`` similarity matrix (ties count
+    against the query)."""
     own = np.diag(sim)[:, None]
     return (sim >= own).sum(axis=1) - 1
+
+
+def head_similarities(matcher: CellMatcher, queries: np.ndarray, gallery: np.ndarray) -> np.ndarray:
+    """``(Q, G)`` similarities of uint8 query images ``(Q, H, W, 3)`` to gallery images: the
+    best cell logit of each gallery image against each query's target code."""
+    t = matcher.target_code(queries)  # (Q, D)
+    c = matcher.view_codes(gallery)  # (G, h, w, D)
+    cells = c.reshape(len(c), -1, c.shape[-1]) @ t.T  # (G, h*w, Q)
+    scale = float(matcher.head.log_scale.detach().exp())
+    return (scale * cells.max(axis=1) - float(matcher.head.bias.detach())).T
 
 
 def evaluate_retrieval(
@@ -60,14 +79,22 @@ def evaluate_retrieval(
     nav: NavGrid | None = None,
     renderer: Renderer | None = None,
     control: bool = False,
+    matcher: CellMatcher | None = None,
+    gallery_px: int | None = None,
 ) -> RetrievalResult:
-    """Retrieval over ``scene``'s targets; ``control`` also scores queries with the object
-    erased from the target image (chance is ``1 / n_queries``)."""
+    """Retrieval over ``scene``'s targets with the backbone's cosine, or with ``matcher``'s
+    head when given (its backbone is then used); ``control`` also scores queries with the
+    object erased from the target image (chance is ``1 / n_queries``). ``gallery_px``: the
+    side of the gallery's close-ups (default: the queries' ``image_config``), e.g. the robot
+    camera's 128 px against 224 px target images."""
     cfg = config or WorldConfig()
     icfg = image_config or cfg.target_image
     renderer = renderer or Renderer(scene)
     nav = nav or NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
     targets = scene.targets
+    gcfg = icfg
+    if gallery_px is not None:
+        gcfg = dataclasses.replace(icfg, width_px=gallery_px, height_px=gallery_px)
     views, images = target_images(targets, nav, renderer, seed, icfg)
     keep, round_images = [], []
     for i, (obj, view) in enumerate(zip(targets, views)):
@@ -76,18 +103,23 @@ def evaluate_retrieval(
         )
         if other is not None:
             keep.append(i)
-            round_images.append(render_closeup(renderer, other, icfg))
+            round_images.append(render_closeup(renderer, other, gcfg))
     if not keep:
         return RetrievalResult(len(targets), 0, 0.0, 0.0, np.zeros(0, dtype=np.int64))
-    q = backbone.embed(images[keep])
-    g = backbone.embed(np.stack(round_images))
-    ranks = retrieval_ranks(q, g)
+    gallery = np.stack(round_images)
+
+    def ranks_of(queries: np.ndarray) -> np.ndarray:
+        if matcher is not None:
+            return similarity_ranks(head_similarities(matcher, queries, gallery))
+        return retrieval_ranks(backbone.embed(queries), backbone.embed(gallery))
+
+    ranks = ranks_of(images[keep])
     erased_top1 = erased_top5 = float("nan")
     if control:
         erased = np.stack(
             [render_closeup(renderer, views[i], icfg, hide_object=True) for i in keep]
         )
-        erased_ranks = retrieval_ranks(backbone.embed(erased), g)
+        erased_ranks = ranks_of(erased)
         erased_top1 = float(np.mean(erased_ranks == 0))
         erased_top5 = float(np.mean(erased_ranks < 5))
     return RetrievalResult(
