@@ -42,6 +42,7 @@ def test_tables_by_hand() -> None:
         {
             "house": 1,
             "measure": "retrieval",
+            "similarity": "head",
             "gallery_px": 128,
             "n": 104,
             "top1": 0.875,
@@ -53,7 +54,7 @@ def test_tables_by_hand() -> None:
     assert lines[2] == "| 0 | episodes | start | 100 | 0.993 | 0.84 | 0.34 | 0.02 | 0.30 | 0.15 |"
     assert lines[3] == "| 0 | tour | – | 88 | 0.980 | 0.90 | 0.30 | 0.00 | 0.00 | 0.00 |"
     assert lines[4] == ""
-    assert lines[7] == "| 1 | 128 | 104 | 0.875 | 0.990 | 0.019 |"
+    assert lines[7] == "| 1 | head | 128 | 104 | 0.875 | 0.990 | 0.019 |"
     assert len(lines) == 8
 
 

@@ -11,7 +11,8 @@ Three measures, each with its erased-object control, on one generated house:
 - ``tour``: the same on one teacher tour of the whole house (every target the tour sees);
 - ``retrieval``: top-1 / top-5 of each target image among close-ups of all targets taken
   60–120° further round, at the gallery sizes of the robot camera (128 px) and the teacher's
-  (224 px); the control erases the object from the target image.
+  (224 px), by the head and, for comparison, by the backbone's cosine of pooled features; the
+  control erases the object from the target image.
 
 The maps use estimator ``bearing`` with the head's scores and the teacher map's settings
 (``TEACHER_MAP_CONFIG``); retrieval scores a gallery image by its best cell.
@@ -108,21 +109,29 @@ def head_report(
         rows.append(_map_row(house, "tour", "", score))
     if "retrieval" in measures:
         for px in GALLERY_PX:
-            say(f"house {house}: retrieval, gallery {px} px")
-            res = evaluate_retrieval(
-                scene, matcher.backbone, seed, world, control=True, matcher=matcher, gallery_px=px
-            )
-            rows.append(
-                {
-                    "house": house,
-                    "measure": "retrieval",
-                    "gallery_px": px,
-                    "n": res.n_queries,
-                    "top1": res.top1,
-                    "top5": res.top5,
-                    "erased_top1": res.erased_top1,
-                }
-            )
+            for similarity in ("head", "cosine"):
+                say(f"house {house}: retrieval, gallery {px} px, {similarity}")
+                res = evaluate_retrieval(
+                    scene,
+                    matcher.backbone,
+                    seed,
+                    world,
+                    control=True,
+                    matcher=matcher if similarity == "head" else None,
+                    gallery_px=px,
+                )
+                rows.append(
+                    {
+                        "house": house,
+                        "measure": "retrieval",
+                        "similarity": similarity,
+                        "gallery_px": px,
+                        "n": res.n_queries,
+                        "top1": res.top1,
+                        "top5": res.top5,
+                        "erased_top1": res.erased_top1,
+                    }
+                )
     return rows
 
 
@@ -154,11 +163,11 @@ def markdown_tables(rows: Iterable[dict[str, Any]]) -> str:
         if out:
             out.append("")
         out += [
-            "| house | gallery [px] | queries | top-1 | top-5 | top-1, object erased |",
-            "|---|---|---|---|---|---|",
+            "| house | similarity | gallery [px] | queries | top-1 | top-5 | top-1, object erased |",
+            "|---|---|---|---|---|---|---|",
         ]
         out += [
-            f"| {r['house']} | {r['gallery_px']} | {r['n']} | {_f(r['top1'], 3)} "
+            f"| {r['house']} | {r['similarity']} | {r['gallery_px']} | {r['n']} | {_f(r['top1'], 3)} "
             f"| {_f(r['top5'], 3)} | {_f(r['erased_top1'], 3)} |"
             for r in ret
         ]
