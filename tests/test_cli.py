@@ -470,6 +470,34 @@ def test_import_refuses_a_string_for_is_target(obj_mesh: Path, tmp_path: Path) -
     assert_error(res, "is_target", absent=(out,))
 
 
+def test_import_reports_and_marks_the_targets_no_cell_can_detect(
+    obj_mesh: Path, tmp_path: Path
+) -> None:
+    # Object 9's box holds no face of the mesh: no ray can ever hit it.
+    ghost = {"id": 9, "name": "ghost", "category": "box", "bbox_min": [3, 0, 3],
+             "bbox_max": [3.5, 1, 3.5]}  # fmt: skip
+    spec = write_json(tmp_path / "objects.json", {**GOOD_SPEC, "objects": [BOX, ghost]})
+    out = tmp_path / "imported"
+    res = run("scene", "import", obj_mesh, "--objects", spec, "--out", out)
+    assert_ok(res)
+    assert res.stdout == f"wrote {out}: 1 meshes, 2 objects\n"
+    lines = res.stderr.splitlines()
+    assert lines[0].startswith("target 7 (grey box): detectable from ")
+    assert lines[1] == "target 9 (ghost): no traversable cell can detect it"
+    assert "1 of 2 targets cannot be detected" in lines[2] and lines[2].endswith(": 9")
+    raw = json.loads((out / "scene.json").read_text())["objects"]
+    assert [o.get("detectable") for o in raw] == [None, False]  # only the exception is written
+    scene = Scene.load(out)
+    assert [(o.id, o.is_target, o.detectable) for o in scene.objects] == [
+        (7, True, True),
+        (9, True, False),
+    ]
+    bad = {**GOOD_SPEC, "objects": [{**BOX, "detectable": "no"}]}
+    res = run("scene", "import", obj_mesh, "--objects", write_json(tmp_path / "b.json", bad),
+              "--out", tmp_path / "bad")  # fmt: skip
+    assert_error(res, "detectable must be true or false", absent=(tmp_path / "bad",))
+
+
 # --------------------------------------------------------------------------- console script
 def test_console_script_error_is_one_line(broken_copy: Path, tmp_path: Path) -> None:
     """The one subprocess test: the installed entry point, with trimesh failing for real."""

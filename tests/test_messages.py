@@ -99,3 +99,25 @@ def test_random_maps_only_ever_raise_message_error(d: dict[str, object]) -> None
         decode(cbor2.dumps(d))
     except MessageError:
         pass
+
+
+def test_image_codec_refuses_tiny_huge_and_out_of_shape_images() -> None:
+    from connav.transfer.images import ImageError, check_image_size, decode_image, encode_image
+
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    assert decode_image(encode_image(rgb), camera_aspect=1.0).shape == (48, 64, 3)  # 1.33: ok
+    check_image_size(16, 16)
+    check_image_size(2048, 2048)
+    for size, words in (
+        ((15, 64), "image of 15x64 px is smaller than 16 px a side"),
+        ((2049, 2000), "exceeds 2048 px a side"),
+    ):
+        with pytest.raises(ImageError, match=words):
+            check_image_size(*size)
+    with pytest.raises(
+        ImageError, match=r"aspect ratio 0\.50 .* 1\.5x off this proxy's camera's 1\.00"
+    ):
+        check_image_size(32, 64, camera_aspect=1.0)
+    check_image_size(32, 64, camera_aspect=0.5)  # the camera's own shape
+    with pytest.raises(ImageError, match="not a PNG/JPEG image"):
+        decode_image(b"not an image")

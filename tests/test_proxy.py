@@ -101,6 +101,37 @@ def test_bad_requests_get_error_replies_and_the_proxy_goes_on(setup) -> None:  #
     assert isinstance(ok, ObjectMapReply)
 
 
+def _png(height_px: int, width_px: int) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.full((height_px, width_px, 3), 128, np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_tiny_or_out_of_shape_images_get_one_clear_error(setup) -> None:  # type: ignore[no-untyped-def]
+    runner, target, folder = setup
+    history = load_history(folder)
+    truth = history.pose(0)
+    loc = SyntheticLocalizer(
+        PlaceClasses(history.poses), 0.0, lambda _img: truth, np.random.default_rng(0)
+    )
+    proxy = StudentProxy(history, runner.matcher, loc)  # its camera: 224 x 224
+    refused = [
+        (ObjectMapQuery(1, image=_png(1, 1)), "image of 1x1 px is smaller than 16 px a side"),
+        (LocalizeQuery(2, _png(1, 1)), "image of 1x1 px is smaller than 16 px a side"),
+        (LocalizeQuery(3, _png(20, 300)), "image of 300x20 px has aspect ratio 15.00"),
+    ]
+    for msg, words in refused:
+        reply = decode(proxy.handle(encode(msg)))
+        assert isinstance(reply, ErrorReply) and reply.request_id == msg.request_id
+        assert words in reply.error, reply.error
+    view = decode(proxy.handle(encode(LocalizeQuery(4, encode_image(history.rgb[0])))))
+    assert isinstance(view, LocalizeReply)
+    obj = runner.scene.object(target)
+    _, images = target_images([obj], runner.sim.nav, runner.sim.renderer, 0)
+    target_reply = decode(proxy.handle(encode(ObjectMapQuery(5, image=encode_image(images[0])))))
+    assert isinstance(target_reply, ObjectMapReply)
+
+
 def test_localize_reply(setup) -> None:  # type: ignore[no-untyped-def]
     runner, _target, folder = setup
     history = load_history(folder)

@@ -590,3 +590,27 @@ def test_a_failing_worker_process_gives_one_clear_error(
     with pytest.raises(ConnavError, match=r"failed: ConnavError: scene folder not found: .*gone"):
         run_sweep(cfg, db, "process", workers=2, progress=False)
     assert load_rows(db) == []
+
+
+def test_a_sweep_skips_the_targets_marked_undetectable_and_says_how_many(
+    scene_dir: Path, tmp_path: Path
+) -> None:
+    import json
+    import shutil
+
+    folder = tmp_path / "marked"
+    shutil.copytree(scene_dir, folder)
+    meta = json.loads((folder / "scene.json").read_text())
+    ids = sorted(o["id"] for o in meta["objects"] if o.get("is_target", True))[:2]
+    for o in meta["objects"]:
+        if o["id"] == ids[0]:
+            o["detectable"] = False  # as connav scene import marks it
+    (folder / "scene.json").write_text(json.dumps(meta))
+    spec = grid(folder, methods=["frontier"], agent={"max_steps": 5})
+    plans, tasks = resolve(sweep_from_dict(spec))
+    assert plans[0].undetectable == [ids[0]] and [t.target for t in tasks] == [ids[1]]
+    db = tmp_path / "r.sqlite"
+    res = run("sweep", write_yaml(tmp_path / "s.yaml", spec), "--db", db, "--no-progress")
+    assert_ok(res)
+    assert [r["target_id"] for r in load_rows(db)] == [ids[1]]
+    assert "sweep: skipped 1 targets that no traversable cell can detect" in res.stderr

@@ -89,6 +89,15 @@ def detectable_cells(
     return cand[ok]
 
 
+def detectable_counts(scene: Scene, config: WorldConfig | None = None) -> dict[int, int]:
+    """Per target id, how many traversable cells can detect it (:func:`detectable_cells`);
+    0: no episode can be made for it (``connav scene import`` marks such targets)."""
+    cfg = config or WorldConfig()
+    renderer = Renderer(scene)
+    nav = NavGrid.from_scene(scene, cfg.robot, cfg.map.resolution_m)
+    return {o.id: len(detectable_cells(nav, renderer, o.centre, o.id, cfg)) for o in scene.targets}
+
+
 def any_angle_path(nav: NavGrid, start_xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
     """``(K, 2)`` world points of the any-angle shortest path from start to goal, one per cell
     move (steepest descent of the goal's any-angle distance field)."""

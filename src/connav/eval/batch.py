@@ -1,58 +1,60 @@
-"""Many episodes of one scene, on a process pool, into a JSON-lines file.
+"""``connav episode batch``: a sweep of one scene and one seed, written as JSON lines.
 
-A first step towards the sweeps of the experiment issue: every worker loads the scene once;
-rows come back in a fixed order (target, scenario, method), whatever the number of workers.
-Finished rows go to ``OUT.partial`` as they arrive; a rerun of the same batch skips them.
+The same code as ``connav sweep`` (:mod:`connav.eval.runner`): the grid is a
+:class:`~connav.eval.sweep.config.SweepConfig`, validated, expanded and run by the sweep's
+executors (serial with one worker, else a process pool), so its rows are the rows a sweep of
+that config stores. Two things differ, kept for the scripts that read it: the rows come in a
+fixed order (target, scenario, method, P^E) into ``OUT`` as JSON lines, and finished rows go
+to ``OUT.partial`` as they arrive, from which a rerun of the same batch resumes.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from connav.eval.sweep.config import SweepConfig
+from connav.eval.sweep.executors import _settings, run_groups
+from connav.eval.sweep.tasks import Task, group_tasks, resolve
 from connav.fileio import atomic_write_many
 
-_RUNNER: Any = None
 
-
-def _init(scene_dir: str) -> None:
-    global _RUNNER
-    import torch
-
-    from connav.eval.episode import EpisodeRunner
-    from connav.world.scene import Scene
-
-    torch.set_num_threads(1)  # one core per worker process
-    _RUNNER = EpisodeRunner(Scene.load(scene_dir))
-
-
-# (target, scenario, method, seed, P^E, localizer, anchor); the last three are None but for
-# proposed (P^E and anchor: with the synthetic localiser only).
-Task = tuple[int, str, str, int, float | None, str | None, str | None]
-
-
-def _one(task: Task) -> dict[str, Any]:
-    from connav.eval.episode import TransferConfig
-
-    target, scenario, method, seed, p_e, localizer, anchor = task
-    transfer = None
-    if localizer is not None:
-        transfer = TransferConfig(localizer=localizer, p_error=p_e or 0.0, anchor=anchor or "view")
-    return _RUNNER.run(target, scenario, method, seed, transfer=transfer).record()
-
-
-def _key(r: dict[str, Any]) -> Task:
-    return (
-        r["target_id"],
+def _task_of(scene: str, r: dict[str, Any]) -> Task:
+    """The sweep task that gave row ``r`` (a row carries its whole key)."""
+    return Task(
+        scene,
         r["scenario"],
-        r["method"],
+        r["target_id"],
         r["seed"],
+        r["method"],
         r.get("p_e"),
         r.get("localizer"),
-        r.get("anchor"),
+    )
+
+
+def batch_config(
+    scene_dir: Path,
+    target_ids: list[int],
+    scenarios: list[str],
+    methods: list[str],
+    seed: int,
+    p_errors: list[float] | None = None,
+    localizer: str = "synthetic",
+    anchor: str = "view",
+) -> SweepConfig:
+    """The sweep of a batch: one scene, one seed, these targets (``p_errors`` default
+    ``[0.0]``; ``anchor`` applies to the synthetic localiser only)."""
+    return SweepConfig(
+        scenes=(str(scene_dir),),
+        scenarios=tuple(scenarios),
+        methods=tuple(methods),
+        p_errors=tuple(p_errors) if p_errors is not None else (0.0,),
+        localizer=localizer,
+        anchor=anchor if localizer == "synthetic" else "view",
+        targets=tuple(target_ids),
+        seeds=(seed,),
     )
 
 
@@ -70,51 +72,39 @@ def run_batch(
 ) -> list[dict[str, Any]]:
     """Every (target, scenario, method) episode; ``proposed`` with the ``synthetic``
     localiser runs once per P^E of ``p_errors`` (default ``[0.0]``), with ``learned`` once."""
-    pes: list[float | None] = list(p_errors) if p_errors is not None else [0.0]
-    variants: list[tuple[float | None, str | None, str | None]] = (
-        [(pe, "synthetic", anchor) for pe in pes]
-        if localizer == "synthetic"
-        else [(None, localizer, None)]
-    )
-    tasks: list[Task] = [
-        (t, s, m, seed, pe, loc, anc)
-        for t in target_ids
-        for s in scenarios
-        for m in methods
-        for pe, loc, anc in (variants if m == "proposed" else [(None, None, None)])
-    ]
+    cfg = batch_config(scene_dir, target_ids, scenarios, methods, seed, p_errors, localizer, anchor)
+    plans, tasks = resolve(cfg)
+    # The batch's order: by target first (stable, so scenario, method and P^E follow).
+    position = {t: i for i, t in enumerate(target_ids)}
+    tasks.sort(key=lambda t: position[t.target])
     n = workers or os.cpu_count() or 1
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")  # rows so far: a rerun resumes from them
+    wanted = set(tasks)
     done: dict[Task, dict[str, Any]] = {}
     if partial.exists():
         for line in partial.read_text().splitlines():
             try:
                 r = json.loads(line)
-                done[_key(r)] = r
+                task = _task_of(str(scene_dir), r)
             except (json.JSONDecodeError, KeyError, TypeError):
                 continue  # a line cut short by a kill: run that episode again
+            if task in wanted:
+                done[task] = r
     todo = [t for t in tasks if t not in done]
     with partial.open("w") as fh:
         for r in done.values():
             fh.write(json.dumps(r, sort_keys=True) + "\n")
         fh.flush()
-        pool = None
-        if n == 1 or len(todo) <= 1:
-            if todo:
-                _init(str(scene_dir))
-            results: Any = map(_one, todo)
-        else:
-            pool = ProcessPoolExecutor(n, initializer=_init, initargs=(str(scene_dir),))
-            results = pool.map(_one, todo, chunksize=1)
-        try:
-            for task, row in zip(todo, results):
-                done[task] = row
-                fh.write(json.dumps(row, sort_keys=True) + "\n")
-                fh.flush()
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)
+
+        def on_row(task: Task, row: dict[str, Any]) -> None:
+            done[task] = row
+            fh.write(json.dumps(row, sort_keys=True) + "\n")
+            fh.flush()
+
+        groups = group_tasks(todo)
+        executor = "serial" if n == 1 or len(groups) <= 1 else "process"
+        run_groups(executor, groups, plans, _settings(cfg), n, None, on_row)
     rows = [done[t] for t in tasks]
     text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows)
     atomic_write_many({out: text.encode()})

@@ -226,10 +226,11 @@ def network_benchmarks(
     time comes on top."""
     import multiprocessing as mp
 
+    from connav.transfer.images import encode_image
     from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
     from connav.transfer.messages import LocalizeQuery, ObjectMapQuery, encode
     from connav.transfer.network import ProxyServer
-    from connav.transfer.proxy import StudentProxy, encode_image
+    from connav.transfer.proxy import StudentProxy
 
     assert isinstance(proxy, StudentProxy)
     saved = proxy.localizer

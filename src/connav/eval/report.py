@@ -17,9 +17,7 @@ re-run from the store's config.
 from __future__ import annotations
 
 import base64
-import csv
 import html
-import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,6 +25,16 @@ from typing import Any
 import numpy as np
 
 from connav.errors import ConnavError
+from connav.eval.report_tables import (
+    FAILURE_COLUMNS,
+    PAIRED_COLUMNS,
+    SUMMARY_COLUMNS,
+    failure_markdown,
+    html_table,
+    paired_markdown,
+    summary_csv,
+    summary_markdown,
+)
 from connav.fileio import atomic_write_many
 
 BOOTSTRAP_RESAMPLES = 2000
@@ -199,95 +207,6 @@ def paired_summary(rows: list[dict[str, Any]], seed: int = 0) -> list[dict[str, 
     return out
 
 
-_PAIRED_COLUMNS = (
-    ("scenario", "scenario", "{}"),
-    ("config", "configuration", "{}"),
-    ("baseline", "against", "{}"),
-    ("pairs", "pairs", "{}"),
-    ("spl_diff", "mean SPL difference", "{:+.3f}"),
-    ("ci_low", "95 % CI low", "{:+.3f}"),
-    ("ci_high", "95 % CI high", "{:+.3f}"),
-    ("better", "better", "{}"),
-    ("worse", "worse", "{}"),
-    ("equal", "equal", "{}"),
-)
-
-
-def _markdown(table: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
-    lines = ["| " + " | ".join(h for _, h, _ in columns) + " |"]
-    lines.append("|" + "---|" * len(columns))
-    for s in table:
-        lines.append("| " + " | ".join(_cell(s[k], f) for k, _, f in columns) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _html_table(table: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
-    head = "".join(f"<th>{html.escape(h)}</th>" for _, h, _ in columns)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(_cell(s[k], f))}</td>" for k, _, f in columns) + "</tr>"
-        for s in table
-    )
-    return f"<table><tr>{head}</tr>{body}</table>"
-
-
-_FAILURE_COLUMNS = (
-    ("scenario", "scenario", "{}"),
-    ("config", "configuration", "{}"),
-    ("episodes", "episodes", "{}"),
-    ("detected", "detected", "{}"),
-    ("budget", "budget", "{}"),
-    ("explored", "explored", "{}"),
-    ("other", "other", "{}"),
-    ("entered_goal", "failures that entered the goal region", "{}"),
-    ("nearest_m", "failures' median nearest approach [m]", "{:.2f}"),
-    ("excluded", "sub-goals given up per failure", "{:.1f}"),
-    ("repeated", "sub-goals repeated per failure", "{:.1f}"),
-)
-
-
-def _cell(value: Any, fmt: str) -> str:
-    return "–" if value is None else fmt.format(value)
-
-
-def failure_markdown(table: list[dict[str, Any]]) -> str:
-    return _markdown(table, _FAILURE_COLUMNS)
-
-
-def paired_markdown(table: list[dict[str, Any]]) -> str:
-    return _markdown(table, _PAIRED_COLUMNS)
-
-
-_COLUMNS = (
-    ("scenario", "scenario", "{}"),
-    ("config", "configuration", "{}"),
-    ("episodes", "episodes", "{}"),
-    ("success", "success", "{:.2f}"),
-    ("spl", "mean SPL", "{:.3f}"),
-    ("spl_ci_low", "SPL 95 % CI low", "{:.3f}"),
-    ("spl_ci_high", "SPL 95 % CI high", "{:.3f}"),
-    ("soft_spl", "mean SoftSPL", "{:.3f}"),
-    ("bytes_per_episode", "bytes / episode", "{:,.0f}"),
-    ("bytes_down_per_episode", "bytes down / episode", "{:,.0f}"),
-)
-
-
-def summary_csv(summary: list[dict[str, Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow([k for k, _, _ in _COLUMNS])
-    for s in summary:
-        w.writerow([repr(s[k]) if isinstance(s[k], float) else s[k] for k, _, _ in _COLUMNS])
-    return buf.getvalue()
-
-
-def summary_markdown(summary: list[dict[str, Any]]) -> str:
-    lines = ["| " + " | ".join(h for _, h, _ in _COLUMNS) + " |"]
-    lines.append("|" + "---|" * len(_COLUMNS))
-    for s in summary:
-        lines.append("| " + " | ".join(f.format(s[k]) for k, _, f in _COLUMNS) + " |")
-    return "\n".join(lines) + "\n"
-
-
 def pick_episodes(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The episodes a report draws, two per scenario: the target where the first
     configuration (``proposed`` at the lowest P^E, when there) beat ``wo_merge`` by the most
@@ -320,10 +239,10 @@ def _html(
     failures: Sequence[dict[str, Any]] = (),
     paired: Sequence[dict[str, Any]] = (),
 ) -> str:
-    head = "".join(f"<th>{html.escape(h)}</th>" for _, h, _ in _COLUMNS)
+    head = "".join(f"<th>{html.escape(h)}</th>" for _, h, _ in SUMMARY_COLUMNS)
     body = "".join(
         "<tr>"
-        + "".join(f"<td>{html.escape(f.format(s[k]))}</td>" for k, _, f in _COLUMNS)
+        + "".join(f"<td>{html.escape(f.format(s[k]))}</td>" for k, _, f in SUMMARY_COLUMNS)
         + "</tr>"
         for s in summary
     )
@@ -331,14 +250,14 @@ def _html(
         "<h2>How episodes ended</h2><p>End reasons per configuration; over the failures, "
         "how many ever stood where the detector could fire, how near they came to the "
         "target, and the sub-goals they gave up or chose again.</p>"
-        + _html_table(failures, _FAILURE_COLUMNS)
+        + html_table(failures, FAILURE_COLUMNS)
         if failures
         else ""
     )
     ptable = (
         "<h2>Paired by target</h2><p>Each <i>proposed</i> configuration against the baselines "
         "of the same student: the mean SPL difference over the same episodes, with a "
-        "percentile-bootstrap 95 % interval.</p>" + _html_table(paired, _PAIRED_COLUMNS)
+        "percentile-bootstrap 95 % interval.</p>" + html_table(paired, PAIRED_COLUMNS)
         if paired
         else ""
     )

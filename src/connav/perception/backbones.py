@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from connav.errors import ConnavError
+from connav.perception.state_dicts import checked_state_dict, load_weights_file
 from connav.registry import Registry
 
 __all__ = [
@@ -272,7 +273,7 @@ class EfficientNetLite0(Backbone):
         # become odd (e.g. 100 px gives 3x3 instead of 4x4); at 224 and 128 both are identical.
         model = EfficientNet.from_name("efficientnet-lite0", image_size=None)
         source = f"weights file {self.weights_path}"
-        state_dict = _checked_state_dict(model, _load_weights_file(self.weights_path), source)
+        state_dict = checked_state_dict(model, load_weights_file(self.weights_path), source)
         model.load_state_dict(state_dict, strict=True)
         # NHWC runs the depthwise convolutions ~25 % faster on CPU (measured at 128 px, batch
         # 16); the features agree with NCHW to float rounding (|Δ| < 1e-4).
@@ -375,7 +376,7 @@ class VGG16(Backbone):
             )
         path = Path(weights_path)
         self._setup(
-            _load_weights_file(path),
+            load_weights_file(path),
             source=f"weights file {path}",
             input_size=input_size,
             batch_size=batch_size,
@@ -406,7 +407,7 @@ class VGG16(Backbone):
         Backbone.__init__(self, input_size=input_size, batch_size=batch_size)
         self.weights_path = None
         model = VGG16Net()
-        checked = _checked_state_dict(model, state_dict, source, ignore_prefix="classifier.")
+        checked = checked_state_dict(model, state_dict, source, ignore_prefix="classifier.")
         model.load_state_dict(checked, strict=True)
         self.model = model.eval().requires_grad_(False)
 
@@ -423,66 +424,3 @@ def _check_int(what: str, value: object, minimum: int) -> None:
     """ValueError unless ``value`` is an int (not bool) ``>= minimum``."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{what} must be an integer >= {minimum}, got {value!r}")
-
-
-def _load_weights_file(path: Path) -> object:
-    """``torch.load`` a weights file safely (``weights_only``) on CPU; ConnavError naming it."""
-    if not path.exists():
-        raise ConnavError(f"weights file {path} does not exist")
-    if not path.is_file():
-        raise ConnavError(f"weights file {path} is not a file")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types (UnpicklingError, RuntimeError, ...)
-        detail = (str(exc).strip().splitlines() or [""])[0][:200]
-        raise ConnavError(
-            f"weights file {path} could not be read as a torch state dict "
-            f"({type(exc).__name__}: {detail})"
-        ) from exc
-
-
-def _preview(items: list[str], limit: int = 5) -> str:
-    shown = ", ".join(items[:limit])
-    return shown + (f", ... ({len(items)} in all)" if len(items) > limit else "")
-
-
-def _checked_state_dict(
-    model: nn.Module, state_dict: object, source: str, ignore_prefix: str | None = None
-) -> dict[str, torch.Tensor]:
-    """Check ``state_dict`` against ``model`` (keys, tensor shapes, finite values).
-
-    Keys starting with ``ignore_prefix`` are dropped. Returns the kept entries; raises
-    ConnavError starting with ``source`` and saying what is wrong.
-    """
-    if not isinstance(state_dict, Mapping):
-        raise ConnavError(
-            f"{source}: expected a state dict (mapping of parameter names to tensors), "
-            f"got {type(state_dict).__name__}"
-        )
-    expected = model.state_dict()
-    kept = {
-        str(key): value
-        for key, value in state_dict.items()
-        if ignore_prefix is None or not str(key).startswith(ignore_prefix)
-    }
-    problems = []
-    missing = sorted(set(expected) - set(kept))
-    if missing:
-        problems.append(f"missing keys {_preview(missing)}")
-    unexpected = sorted(set(kept) - set(expected))
-    if unexpected:
-        problems.append(f"unexpected keys {_preview(unexpected)}")
-    bad = []
-    for key in sorted(set(kept) & set(expected)):
-        value, want = kept[key], expected[key]
-        if not isinstance(value, torch.Tensor):
-            bad.append(f"{key} is a {type(value).__name__}, not a tensor")
-        elif value.shape != want.shape:
-            bad.append(f"{key} has shape {tuple(value.shape)}, expected {tuple(want.shape)}")
-        elif value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            bad.append(f"{key} contains NaN or infinite values")
-    if bad:
-        problems.append(_preview(bad))
-    if problems:
-        raise ConnavError(f"{source} does not fit {type(model).__name__}: " + "; ".join(problems))
-    return kept

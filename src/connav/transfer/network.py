@@ -6,7 +6,7 @@ fair-queued between its students; :class:`ZmqTransport` is the student's
 :class:`~connav.transfer.transport.Transport` over a DEALER socket, with a per-request timeout
 and "lazy pirate" retries (on a timeout the socket is closed and opened again). The wire
 carries exactly the bytes of ``connav.transfer.messages``, one ZeroMQ frame per message, so a
-run over the network counts the bytes of a run in process. CurveZMQ (:func:`keygen`,
+run over the network counts the bytes of a run in process. CurveZMQ (:mod:`~connav.transfer.keys`:
 :class:`ServerKeys`, :class:`ClientKeys`) encrypts the link and admits only listed students.
 The decisions (limits, deadline, retries, logging) are in ``docs/network.md``.
 """
@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import threading
 import time
 import traceback
@@ -29,7 +28,24 @@ import cbor2
 import zmq
 
 from connav.errors import ConnavError
+from connav.transfer.keys import ClientKeys, ServerKeys, keygen, parse_endpoint
 from connav.transfer.messages import KINDS, MAX_MESSAGE_BYTES, ErrorReply, encode
+
+# keygen, parse_endpoint and the key classes live in connav.transfer.keys; named here too.
+__all__ = [
+    "DEFAULT_DEADLINE_S",
+    "DEFAULT_RETRIES",
+    "DEFAULT_TIMEOUT_S",
+    "LOG",
+    "SOCKET_LIMIT_BYTES",
+    "ClientKeys",
+    "ProxyServer",
+    "RemoteTeacher",
+    "ServerKeys",
+    "ZmqTransport",
+    "keygen",
+    "parse_endpoint",
+]
 
 LOG = logging.getLogger("connav.proxy")
 
@@ -41,113 +57,6 @@ DEFAULT_DEADLINE_S = 2.0  # the server's limit on computing one answer
 SOCKET_LIMIT_BYTES = 2 * MAX_MESSAGE_BYTES
 RECEIVE_QUEUE_FRAMES = 100
 _POLL_MS = 100  # how often the server's loop looks at its stop flag
-
-_HOST = r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]*[A-Za-z0-9])?|\*)"
-_ENDPOINT = re.compile(rf"tcp://{_HOST}:(?P<port>\d{{1,5}}|\*)")
-_KEY_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
-_Z85_KEY_CHARS = 40  # a Curve25519 key in Z85 text
-
-
-def parse_endpoint(text: str, what: str = "--teacher", bind: bool = False) -> str:
-    """``tcp://HOST:PORT`` checked, or :class:`ConnavError` naming ``what``. To bind, HOST may
-    be ``*`` (every interface) and PORT ``0`` or ``*`` (a free port, returned as ``*``)."""
-    m = _ENDPOINT.fullmatch(text.strip()) if isinstance(text, str) else None
-    if m is None:
-        raise ConnavError(
-            f"{what} must be tcp://HOST:PORT (e.g. tcp://127.0.0.1:5555), got {text!r}"
-        )
-    host, port = m["host"], m["port"]
-    if host == "*" and not bind:
-        raise ConnavError(f"{what}: a client connects to a host, not '*', got {text!r}")
-    if port in ("*", "0"):
-        if not bind:
-            raise ConnavError(f"{what}: port must be 1..65535, got {text!r}")
-        port = "*"
-    elif not 1 <= int(port) <= 65535:
-        raise ConnavError(f"{what}: port must be 1..65535 (0 to bind a free one), got {text!r}")
-    return f"tcp://{host}:{port}"
-
-
-# --------------------------------------------------------------------------- keys
-
-
-def keygen(folder: Path, name: str) -> tuple[Path, Path]:
-    """A new CurveZMQ keypair: ``FOLDER/NAME.key`` (public, to hand out) and
-    ``FOLDER/NAME.key_secret`` (both keys, readable by the owner only). Never overwrites."""
-    if not _KEY_NAME.fullmatch(name):
-        raise ConnavError(f"--name must be letters, digits, '_', '-' or '.', got {name!r}")
-    import zmq.auth
-
-    folder = Path(folder)
-    public, secret = folder / f"{name}.key", folder / f"{name}.key_secret"
-    for p in (public, secret):
-        if p.exists():
-            raise ConnavError(f"{p} exists already; choose another --name or folder")
-    folder.mkdir(parents=True, exist_ok=True)
-    made_public, made_secret = (Path(p) for p in zmq.auth.create_certificates(folder, name))
-    made_secret.chmod(0o600)  # pyzmq leaves it as the umask makes it
-    return made_public, made_secret
-
-
-def _load_key_file(path: Path, what: str, secret: bool) -> tuple[bytes, bytes | None]:
-    import zmq.auth
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConnavError(f"{what}: key file not found: {p}")
-    try:
-        pub, sec = zmq.auth.load_certificate(p)
-    except (OSError, ValueError) as exc:
-        raise ConnavError(f"{what}: {p} is not a key file of connav proxy keygen: {exc}") from None
-    if len(pub) != _Z85_KEY_CHARS or (sec is not None and len(sec) != _Z85_KEY_CHARS):
-        raise ConnavError(f"{what}: {p} holds a malformed key (Z85, 40 characters)")
-    if secret and sec is None:
-        raise ConnavError(f"{what}: {p} holds no secret key (give the NAME.key_secret file)")
-    return pub, sec
-
-
-@dataclass(frozen=True)
-class ClientKeys:
-    """A student's CurveZMQ keys: the teacher's public key and the student's own pair."""
-
-    server_public: bytes
-    public: bytes
-    secret: bytes
-
-    @staticmethod
-    def load(
-        teacher_key: Path,
-        client_key: Path,
-        what: tuple[str, str] = ("--teacher-key", "--client-key"),
-    ) -> ClientKeys:
-        server_public, _ = _load_key_file(teacher_key, what[0], secret=False)
-        public, secret = _load_key_file(client_key, what[1], secret=True)
-        assert secret is not None
-        return ClientKeys(server_public, public, secret)
-
-
-@dataclass(frozen=True)
-class ServerKeys:
-    """The teacher's CurveZMQ keypair and the folder of the students' allowed public keys."""
-
-    public: bytes
-    secret: bytes
-    allow_dir: Path
-
-    @staticmethod
-    def load(key: Path, allow: Path) -> ServerKeys:
-        public, secret = _load_key_file(key, "--key", secret=True)
-        assert secret is not None
-        folder = Path(allow)
-        if not folder.is_dir():
-            raise ConnavError(f"--allow: folder not found: {folder}")
-        if not any(folder.glob("*.key")):
-            raise ConnavError(
-                f"--allow: no public keys (*.key) in {folder}: no student could connect"
-            )
-        for p in folder.glob("*.key"):
-            _load_key_file(p, "--allow", secret=False)
-        return ServerKeys(public, secret, folder)
 
 
 # --------------------------------------------------------------------------- student side

@@ -21,7 +21,6 @@ import math
 from typing import Protocol
 
 import numpy as np
-from PIL import Image
 from scipy.special import expit
 
 from connav.data.history import History
@@ -36,6 +35,7 @@ from connav.mapping.object_map import (
     StackedViews,
 )
 from connav.perception.cellhead import CellMatcher
+from connav.transfer.images import MAX_IMAGE_SIDE_PX, ImageError, decode_image, encode_image
 from connav.transfer.localizers import LocalizeResult
 from connav.transfer.messages import (
     ErrorReply,
@@ -49,31 +49,19 @@ from connav.transfer.messages import (
     encode,
 )
 
-MAX_IMAGE_SIDE_PX = 2048
+# The image codec lives in connav.transfer.images; named here too.
+__all__ = [
+    "MAX_IMAGE_SIDE_PX",
+    "ImageError",
+    "Localizer",
+    "StudentProxy",
+    "decode_image",
+    "encode_image",
+]
 
 
 class Localizer(Protocol):
     def localize(self, image: np.ndarray) -> LocalizeResult: ...
-
-
-def decode_image(data: bytes) -> np.ndarray:
-    """PNG/JPEG bytes → uint8 RGB ``(H, W, 3)``; :class:`MessageError` if it is not one."""
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            if max(im.size) > MAX_IMAGE_SIDE_PX:
-                raise MessageError(f"image of {im.size} px exceeds {MAX_IMAGE_SIDE_PX} px a side")
-            return np.asarray(im.convert("RGB"))
-    except MessageError:
-        raise
-    except Exception as exc:  # PIL raises many types on garbage
-        raise MessageError(f"not a PNG/JPEG image: {exc}") from None
-
-
-def encode_image(rgb: np.ndarray, quality: int = 90) -> bytes:
-    """uint8 RGB → JPEG bytes (a 128² view: ~3 KB, a third of its PNG)."""
-    buf = io.BytesIO()
-    Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
 
 
 class StudentProxy:
@@ -92,6 +80,8 @@ class StudentProxy:
         self.matcher = matcher
         self.localizer = localizer
         self.top_k = top_k
+        # Images far from this shape are refused (see connav.transfer.images).
+        self.camera_aspect = history.camera.width_px / history.camera.height_px
         xy = history.poses[:, :2]
         self.grid = GridSpec.covering(xy.min(axis=0), xy.max(axis=0), 0.1, margin_m)
         self.map_config = map_config or TEACHER_MAP_CONFIG
@@ -159,10 +149,12 @@ class StudentProxy:
             if msg.code is not None:
                 code = msg.code
             else:
-                code = self.matcher.target_code(decode_image(msg.image or b""))[0]
+                code = self.matcher.target_code(decode_image(msg.image or b"", self.camera_aspect))[
+                    0
+                ]
             return ObjectMapReply(msg.request_id, self.object_map(code))
         if isinstance(msg, LocalizeQuery):
-            res = self.localize(decode_image(msg.image))
+            res = self.localize(decode_image(msg.image, self.camera_aspect))
             hyps = tuple((*h.pose.as_tuple(), h.score) for h in res.hypotheses)
             return LocalizeReply(msg.request_id, hyps)
         return ErrorReply(
@@ -176,5 +168,5 @@ class StudentProxy:
             msg = decode(request)
             rid = msg.request_id
             return encode(self.answer(msg))
-        except MessageError as exc:
+        except (MessageError, ImageError) as exc:
             return encode(ErrorReply(rid, str(exc)))

@@ -13,6 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from connav.mapping.codec import SparseMap
+from connav.transfer.images import encode_image
 from connav.transfer.messages import (
     LocalizeQuery,
     LocalizeReply,
@@ -22,7 +23,7 @@ from connav.transfer.messages import (
     decode,
     encode,
 )
-from connav.transfer.proxy import StudentProxy, encode_image
+from connav.transfer.proxy import StudentProxy
 
 
 class Transport(Protocol):

@@ -51,6 +51,9 @@ class SceneObject:
     bbox_max: tuple[float, float, float]
     is_target: bool = True
     looks: dict[str, Any] = field(default_factory=dict)
+    # False: no traversable cell can detect this target (``connav scene import`` checks it);
+    # it stays in the scene and sweeps skip it.
+    detectable: bool = True
 
     @property
     def centre(self) -> np.ndarray:
@@ -60,6 +63,8 @@ class SceneObject:
         d = asdict(self)
         d["bbox_min"] = list(self.bbox_min)
         d["bbox_max"] = list(self.bbox_max)
+        if self.detectable:
+            del d["detectable"]  # only the exception is written: scene files stay as they were
         return d
 
     @staticmethod
@@ -67,11 +72,11 @@ class SceneObject:
         for key in ("id",):
             if isinstance(d.get(key), bool) or not isinstance(d.get(key), int):
                 raise ConnavError(f"{where}: object id must be an integer, got {d.get(key)!r}")
-        if not isinstance(d.get("is_target", True), bool):
-            raise ConnavError(
-                f"{where}: object {d['id']}: is_target must be true or false, "
-                f"got {d.get('is_target')!r}"
-            )
+        for flag in ("is_target", "detectable"):
+            if not isinstance(d.get(flag, True), bool):
+                raise ConnavError(
+                    f"{where}: object {d['id']}: {flag} must be true or false, got {d.get(flag)!r}"
+                )
         try:
             obj = SceneObject(
                 id=int(d["id"]),
@@ -85,6 +90,7 @@ class SceneObject:
                 bbox_max=_triple(d["bbox_max"]),
                 is_target=bool(d.get("is_target", True)),
                 looks=dict(d.get("looks", {})),
+                detectable=bool(d.get("detectable", True)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ConnavError(f"{where}: bad object entry {d!r}: {exc!r}") from exc

@@ -1,0 +1,7 @@
+"""``python -m connav.cli``: the ``connav`` command."""
+
+from __future__ import annotations
+
+from connav.cli import main
+
+main()

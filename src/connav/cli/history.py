@@ -1,0 +1,119 @@
+"""The ``connav history`` commands (record and check teacher histories, train their
+localiser) and ``connav localizer-eval``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from connav.cli.common import _fail, _load_world, app
+from connav.errors import ConnavError
+
+history_app = typer.Typer(no_args_is_help=True, help="Record and check teacher histories.")
+
+
+@history_app.command("record")
+def history_record(
+    scene: Annotated[Path, typer.Option(help="Scene folder.")],
+    out: Annotated[Path, typer.Option(help="New history folder to write.")],
+    target: Annotated[
+        int | None, typer.Option(help="The episode's target id (omit with --tour).")
+    ] = None,
+    scenario: Annotated[str, typer.Option(help="start | start_goal")] = "start",
+    seed: Annotated[int, typer.Option(help="Episode (or tour) seed.")] = 0,
+    tour: Annotated[bool, typer.Option(help="Record one tour of the house instead.")] = False,
+    camera_px: Annotated[int, typer.Option(help="The teacher camera's side [px].")] = 224,
+) -> None:
+    """Record a teacher's history (views, depth, poses in its own frame) from the simulator."""
+    import dataclasses
+
+    from connav.data.episodes import make_episode
+    from connav.data.history import record_history, write_history
+    from connav.data.tour import teacher_tour
+
+    try:
+        if camera_px < 32:
+            raise ConnavError(f"--camera-px must be at least 32, got {camera_px}")
+        if out.exists():
+            raise ConnavError(f"{out} exists already; choose a new folder")
+        cfg, sc, renderer, nav = _load_world(scene)
+        if tour:
+            world = teacher_tour(nav, seed)
+        else:
+            if target is None:
+                raise ConnavError("give --target ID (or --tour)")
+            world = make_episode(sc, nav, renderer, target, scenario, seed, cfg).teacher_path
+        cam = dataclasses.replace(cfg.camera, width_px=camera_px, height_px=camera_px)
+        h = record_history(renderer, world, cam)
+        write_history(out, h.poses, h.rgb, h.depth_m, cam)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {out}: {len(h)} views at {camera_px} px")
+
+
+@history_app.command("check")
+def history_check(folder: Annotated[Path, typer.Argument(help="History folder.")]) -> None:
+    """Validate a history folder (table, camera, every image); print a summary."""
+    from connav.data.history import load_history
+
+    try:
+        h = load_history(folder)
+        _ = h.rgb
+        depth = h.depth_m
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(
+        json.dumps(
+            {
+                "views": len(h),
+                "camera_px": [h.camera.width_px, h.camera.height_px],
+                "depth": depth is not None,
+                "path_m": float(np.hypot(*np.diff(h.poses[:, :2], axis=0).T).sum()),
+            }
+        )
+    )
+
+
+@history_app.command("localizer")
+def history_localizer(
+    folder: Annotated[Path, typer.Argument(help="History folder.")],
+) -> None:
+    """Train the learned localiser on a history (saved in FOLDER/.connav/, reused after)."""
+    from connav.data.history import load_history
+    from connav.transfer.localizers import learned_localizer
+
+    try:
+        loc = learned_localizer(load_history(folder))
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"places": len(loc.places), **loc.classifier.meta}))
+
+
+@app.command("localizer-eval")
+def localizer_eval(
+    scene: Annotated[Path, typer.Option(help="Scene folder.")],
+    seed: Annotated[int, typer.Option(help="Tour seed.")] = 0,
+    setting: Annotated[
+        str, typer.Option(help="paper | fast (the classifier's training).")
+    ] = "fast",
+    min_inliers: Annotated[int, typer.Option(help="ORB/RANSAC inliers to accept a place.")] = 0,
+) -> None:
+    """Accuracy, rejection rate and effective P^E of the learned localiser on a house."""
+    from connav.eval.localizer_eval import evaluate_localizer
+    from connav.perception.placenet import PLACENET_SETTINGS, OrbConfig
+    from connav.world.scene import Scene
+
+    try:
+        if setting not in PLACENET_SETTINGS:
+            raise ConnavError(
+                f"unknown --setting {setting!r} (known: {', '.join(PLACENET_SETTINGS)})"
+            )
+        orb = OrbConfig(min_inliers=min_inliers) if min_inliers > 0 else None
+        res = evaluate_localizer(Scene.load(scene), seed, PLACENET_SETTINGS[setting], orb)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps(res.as_dict()))

@@ -1,0 +1,149 @@
+"""A sweep's episodes: the :class:`Task` of each, their fixed order and groups, and the
+scenes they run on (:func:`resolve`).
+
+* **Scenes.** Each entry of ``scenes`` is a scene folder (``scene.glb`` + ``scene.json``,
+  relative paths from the current directory) or ``house:SEED``, a procedural house that is
+  generated once into ``scene_cache/house_SEED_gV`` (V = the generator's version, so a new
+  generator never reuses an old file) and loaded from there after. The entry, as written,
+  is the row's ``scene``.
+* **Order and grouping.** Tasks come in a fixed order: scene, scenario, target, seed, then
+  the methods as listed and P^E as listed. The tasks of one (scene, scenario, target, seed)
+  form a *group* that one worker runs in order (see :mod:`connav.eval.sweep.executors`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+from connav.errors import ConnavError
+from connav.eval.sweep.config import SweepConfig, _field_error, _house_seed, validate
+from connav.world.scene import Scene
+
+NO_P_E = -1.0  # key sentinel: the row has no P^E
+NO_LOCALIZER = ""  # key sentinel: the row has no localiser
+
+
+class Task(NamedTuple):
+    """One episode of a sweep; ``p_e`` and ``localizer`` are None where they do not apply."""
+
+    scene: str
+    scenario: str
+    target: int
+    seed: int
+    method: str
+    p_e: float | None
+    localizer: str | None
+
+    def key(self) -> tuple[str, str, str, float, str, int, int]:
+        """The store's primary key, with the sentinels for None."""
+        return (
+            self.scene,
+            self.scenario,
+            self.method,
+            NO_P_E if self.p_e is None else self.p_e,
+            NO_LOCALIZER if self.localizer is None else self.localizer,
+            self.target,
+            self.seed,
+        )
+
+
+def expand_tasks(cfg: SweepConfig, target_ids: dict[str, list[int]]) -> list[Task]:
+    """Every task of the grid in the fixed order (scene, scenario, target, seed, method,
+    P^E); ``target_ids`` are each scene's resolved targets (see :func:`resolve`)."""
+    variants: list[tuple[float | None, str | None]] = (
+        [(pe, "synthetic") for pe in cfg.p_errors]
+        if cfg.localizer == "synthetic"
+        else [(None, cfg.localizer)]
+    )
+    return [
+        Task(scene, scenario, target, seed, method, pe, loc)
+        for scene in cfg.scenes
+        for scenario in cfg.scenarios
+        for target in target_ids[scene]
+        for seed in cfg.seeds
+        for method in cfg.methods
+        for pe, loc in (variants if method == "proposed" else [(None, None)])
+    ]
+
+
+def group_tasks(tasks: list[Task]) -> list[list[Task]]:
+    """Consecutive tasks of one (scene, scenario, target, seed), in order: a worker runs a
+    group in one go so that its teacher side is built once."""
+    groups: list[list[Task]] = []
+    for t in tasks:
+        if groups and _group_of(groups[-1][0]) == _group_of(t):
+            groups[-1].append(t)
+        else:
+            groups.append([t])
+    return groups
+
+
+def _group_of(t: Task) -> tuple[str, str, int, int]:
+    return (t.scene, t.scenario, t.target, t.seed)
+
+
+@dataclass
+class ScenePlan:
+    """A scene of a sweep: its key (the config's entry), its folder, and the scene once
+    loaded (or generated, not yet saved when ``generated``)."""
+
+    key: str
+    folder: Path
+    scene: Scene
+    generated: bool = False
+    # Targets of the grid that no traversable cell can detect (marked by scene import):
+    # their episodes cannot be made, so the sweep skips them.
+    undetectable: list[int] = field(default_factory=list)
+
+
+def _cache_folder(cfg: SweepConfig, seed: int) -> Path:
+    from connav.world.houses import GENERATOR_VERSION
+
+    return Path(cfg.scene_cache) / f"house_{seed}_g{GENERATOR_VERSION}"
+
+
+def resolve(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
+    """Load (or generate in memory) every scene, resolve the targets and expand the grid;
+    writes nothing. A bad target or an unreadable scene is refused naming the field; a target
+    marked undetectable is left out of the tasks (see :attr:`ScenePlan.undetectable`)."""
+    from connav.world.houses import generate_house
+
+    validate(cfg)
+    plans: list[ScenePlan] = []
+    ids: dict[str, list[int]] = {}
+    for i, spec in enumerate(cfg.scenes):
+        seed = _house_seed(spec)
+        try:
+            if seed is None:
+                plan = ScenePlan(spec, Path(spec), Scene.load(spec))
+            else:
+                folder = _cache_folder(cfg, seed)
+                if (folder / "scene.json").is_file():
+                    plan = ScenePlan(spec, folder, Scene.load(folder))
+                else:
+                    plan = ScenePlan(spec, folder, generate_house(seed), generated=True)
+        except ConnavError as exc:
+            raise ConnavError(f"config field 'scenes[{i}]': {exc}") from exc
+        plans.append(plan)
+        targets = sorted(o.id for o in plan.scene.targets)
+        t = cfg.targets
+        if isinstance(t, str):
+            ids[spec] = targets
+        elif isinstance(t, int):
+            if t > len(targets):
+                raise _field_error(
+                    "targets", f"asks for {t} targets, scene {spec!r} has {len(targets)}"
+                )
+            ids[spec] = targets[:t]
+        else:
+            known = set(targets)
+            for v in t:
+                if v not in known:
+                    raise _field_error("targets", f"{v} is not a target id of scene {spec!r}")
+            ids[spec] = list(t)
+        lost = {o.id for o in plan.scene.targets if not o.detectable}
+        plan.undetectable = [v for v in ids[spec] if v in lost]
+        ids[spec] = [v for v in ids[spec] if v not in lost]
+    return plans, expand_tasks(cfg, ids)
