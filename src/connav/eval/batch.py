@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from connav.eval.sweep.config import SweepConfig
-from connav.eval.sweep.executors import _settings, run_groups
+from connav.eval.sweep.executors import run_groups, settings_of
 from connav.eval.sweep.tasks import Task, group_tasks, resolve
 from connav.fileio import atomic_write_many
 
@@ -104,7 +104,7 @@ def run_batch(
 
         groups = group_tasks(todo)
         executor = "serial" if n == 1 or len(groups) <= 1 else "process"
-        run_groups(executor, groups, plans, _settings(cfg), n, None, on_row)
+        run_groups(executor, groups, plans, settings_of(cfg), n, None, on_row)
     rows = [done[t] for t in tasks]
     text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows)
     atomic_write_many({out: text.encode()})

@@ -40,11 +40,11 @@ from connav.eval.sweep.config import (
 from connav.eval.sweep.executors import (
     EXECUTORS,
     OnRow,
-    _settings,
     _Worker,
     check_executor,
     episode_worker,
     run_groups,
+    settings_of,
 )
 from connav.eval.sweep.store import (
     SCHEMA_VERSION,
@@ -166,7 +166,7 @@ def run_sweep(
         bar.update(1)
 
     try:
-        run_groups(executor, groups, plans, _settings(cfg), workers, address, on_row)
+        run_groups(executor, groups, plans, settings_of(cfg), workers, address, on_row)
     finally:
         bar.close()
         store.close()

@@ -81,7 +81,7 @@ def preset(name: str) -> SweepConfig:
     raise ConnavError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
 
 
-def _field_error(name: str, message: str) -> ConnavError:
+def field_error(name: str, message: str) -> ConnavError:
     return ConnavError(f"config field '{name}': {message}")
 
 
@@ -89,7 +89,7 @@ def _coerce_targets(value: Any) -> int | tuple[int, ...] | str:
     if isinstance(value, str):
         return value
     if isinstance(value, bool):
-        raise _field_error("targets", f"must be 'all', a count or a list of ids, got {value!r}")
+        raise field_error("targets", f"must be 'all', a count or a list of ids, got {value!r}")
     if isinstance(value, int):
         return value
     if isinstance(value, list | tuple):
@@ -97,7 +97,7 @@ def _coerce_targets(value: Any) -> int | tuple[int, ...] | str:
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ConnavError(f"config field 'targets[{i}]' must be an integer, got {v!r}")
         return tuple(value)
-    raise _field_error("targets", f"must be 'all', a count or a list of ids, got {value!r}")
+    raise field_error("targets", f"must be 'all', a count or a list of ids, got {value!r}")
 
 
 def sweep_from_dict(data: dict[str, Any]) -> SweepConfig:
@@ -135,7 +135,7 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
 
 def _check_names(name: str, values: tuple[str, ...], known: tuple[str, ...], what: str) -> None:
     if not values:
-        raise _field_error(name, f"is empty (known: {', '.join(known)})")
+        raise field_error(name, f"is empty (known: {', '.join(known)})")
     for i, v in enumerate(values):
         if v not in known:
             raise ConnavError(
@@ -148,11 +148,11 @@ def _check_unique(name: str, values: tuple[Any, ...]) -> None:
     seen: set[Any] = set()
     for v in values:
         if v in seen:
-            raise _field_error(name, f"{v!r} is listed twice")
+            raise field_error(name, f"{v!r} is listed twice")
         seen.add(v)
 
 
-def _house_seed(spec: str) -> int | None:
+def house_seed(spec: str) -> int | None:
     """The seed of a ``house:SEED`` entry; None for a folder."""
     if not spec.startswith(_HOUSE_PREFIX):
         return None
@@ -165,11 +165,11 @@ def _house_seed(spec: str) -> int | None:
 def validate(cfg: SweepConfig) -> None:
     """Refuse a broken config, naming the field; needs no scene (see :func:`resolve`)."""
     if not cfg.scenes:
-        raise _field_error("scenes", "is empty")
+        raise field_error("scenes", "is empty")
     for i, spec in enumerate(cfg.scenes):
         if not spec:
             raise ConnavError(f"config field 'scenes[{i}]' is an empty string")
-        if _house_seed(spec) is None:
+        if house_seed(spec) is None:
             folder = Path(spec)
             if not folder.is_dir():
                 raise ConnavError(f"config field 'scenes[{i}]': scene folder not found: {spec}")
@@ -179,47 +179,47 @@ def validate(cfg: SweepConfig) -> None:
     _check_names("scenarios", cfg.scenarios, SCENARIOS, "scenario")
     _check_names("methods", cfg.methods, METHODS, "method")
     if cfg.localizer not in LOCALIZERS:
-        raise _field_error(
+        raise field_error(
             "localizer", f"unknown localizer {cfg.localizer!r} (known: {', '.join(LOCALIZERS)})"
         )
     if cfg.anchor not in ANCHORS:
-        raise _field_error("anchor", f"unknown anchor {cfg.anchor!r} (known: {', '.join(ANCHORS)})")
+        raise field_error("anchor", f"unknown anchor {cfg.anchor!r} (known: {', '.join(ANCHORS)})")
     for i, pe in enumerate(cfg.p_errors):
         if not (math.isfinite(pe) and 0.0 <= pe <= 1.0):
             raise ConnavError(f"config field 'p_errors[{i}]': P^E must be in [0, 1], got {pe}")
     _check_unique("p_errors", cfg.p_errors)
     if "proposed" in cfg.methods and cfg.localizer == "synthetic" and not cfg.p_errors:
-        raise _field_error(
+        raise field_error(
             "p_errors", "is empty, and proposed with the synthetic localizer needs one"
         )
     t = cfg.targets
     if isinstance(t, str):
         if t != "all":
-            raise _field_error("targets", f"must be 'all', a count or a list of ids, got {t!r}")
+            raise field_error("targets", f"must be 'all', a count or a list of ids, got {t!r}")
     elif isinstance(t, int):
         if t < 1:
-            raise _field_error("targets", f"a count of targets must be >= 1, got {t}")
+            raise field_error("targets", f"a count of targets must be >= 1, got {t}")
     else:
         if not t:
-            raise _field_error("targets", "is an empty list")
+            raise field_error("targets", "is an empty list")
         for i, v in enumerate(t):
             if v < 0:
                 raise ConnavError(f"config field 'targets[{i}]': ids are >= 0, got {v}")
         _check_unique("targets", t)
     if not cfg.seeds:
-        raise _field_error("seeds", "is empty")
+        raise field_error("seeds", "is empty")
     for i, s in enumerate(cfg.seeds):
         if s < 0:
             raise ConnavError(f"config field 'seeds[{i}]': seeds are >= 0, got {s}")
     _check_unique("seeds", cfg.seeds)
     if cfg.agent.max_steps < 1:
-        raise _field_error("agent.max_steps", f"must be >= 1, got {cfg.agent.max_steps}")
+        raise field_error("agent.max_steps", f"must be >= 1, got {cfg.agent.max_steps}")
     if cfg.teacher_camera_px < 32:
-        raise _field_error("teacher_camera_px", f"must be >= 32, got {cfg.teacher_camera_px}")
+        raise field_error("teacher_camera_px", f"must be >= 32, got {cfg.teacher_camera_px}")
     if cfg.hypotheses < 1:
-        raise _field_error("hypotheses", f"must be >= 1, got {cfg.hypotheses}")
+        raise field_error("hypotheses", f"must be >= 1, got {cfg.hypotheses}")
     if not cfg.scene_cache:
-        raise _field_error("scene_cache", "is an empty string")
+        raise field_error("scene_cache", "is an empty string")
     remote_teacher(cfg)
 
 
@@ -228,16 +228,16 @@ def remote_teacher(cfg: SweepConfig) -> RemoteTeacher | None:
     if cfg.teacher is None:
         for name in ("teacher_key", "client_key"):
             if getattr(cfg, name) is not None:
-                raise _field_error(name, "applies with 'teacher'")
+                raise field_error(name, "applies with 'teacher'")
         return None
     if "proposed" in cfg.methods and cfg.localizer != "learned":
-        raise _field_error(
+        raise field_error(
             "teacher", "a remote teacher runs its own (learned) localiser: set localizer: learned"
         )
     if not (math.isfinite(cfg.teacher_timeout_s) and cfg.teacher_timeout_s > 0):
-        raise _field_error("teacher_timeout_s", f"must be > 0, got {cfg.teacher_timeout_s}")
+        raise field_error("teacher_timeout_s", f"must be > 0, got {cfg.teacher_timeout_s}")
     if cfg.teacher_retries < 0:
-        raise _field_error("teacher_retries", f"must be >= 0, got {cfg.teacher_retries}")
+        raise field_error("teacher_retries", f"must be >= 0, got {cfg.teacher_retries}")
     return RemoteTeacher.from_options(
         cfg.teacher,
         cfg.teacher_key,

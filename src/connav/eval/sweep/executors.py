@@ -30,7 +30,7 @@ from connav.agent import AgentConfig
 from connav.errors import ConnavError
 from connav.eval.episode import TransferConfig
 from connav.eval.sweep.config import SweepConfig, remote_teacher
-from connav.eval.sweep.tasks import ScenePlan, Task, _group_of
+from connav.eval.sweep.tasks import ScenePlan, Task, group_of
 from connav.transfer.network import RemoteTeacher
 from connav.world.scene import Scene
 
@@ -48,7 +48,8 @@ class _Settings:
     hypotheses: int = 5
 
 
-def _settings(cfg: SweepConfig) -> _Settings:
+def settings_of(cfg: SweepConfig) -> _Settings:
+    """What every episode of ``cfg`` shares (its remote teacher checked)."""
     return _Settings(
         cfg.agent, cfg.anchor, cfg.teacher_camera_px, remote_teacher(cfg), cfg.hypotheses
     )
@@ -87,7 +88,7 @@ class _Worker:
 
     def outcome(self, task: Task) -> Any:
         """The :class:`~connav.eval.episode.EpisodeOutcome` of one task."""
-        group = _group_of(task)
+        group = group_of(task)
         if self.group is not None and group != self.group and self.group[0] in self.runners:
             # The previous group's teacher side is not needed again (groups are contiguous).
             self.runners[self.group[0]].forget_teachers()
@@ -116,7 +117,7 @@ class _Worker:
 def episode_worker(cfg: SweepConfig, scenes: dict[str, Any]) -> _Worker:
     """A worker that runs the tasks of ``cfg`` in this process (``scenes``: key → Scene or
     folder), e.g. to re-run an episode of a store for its picture."""
-    return _Worker(scenes, _settings(cfg))
+    return _Worker(scenes, settings_of(cfg))
 
 
 @contextmanager

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from connav.errors import ConnavError
-from connav.eval.sweep.config import SweepConfig, _field_error, _house_seed, validate
+from connav.eval.sweep.config import SweepConfig, field_error, house_seed, validate
 from connav.world.scene import Scene
 
 NO_P_E = -1.0  # key sentinel: the row has no P^E
@@ -73,14 +73,15 @@ def group_tasks(tasks: list[Task]) -> list[list[Task]]:
     group in one go so that its teacher side is built once."""
     groups: list[list[Task]] = []
     for t in tasks:
-        if groups and _group_of(groups[-1][0]) == _group_of(t):
+        if groups and group_of(groups[-1][0]) == group_of(t):
             groups[-1].append(t)
         else:
             groups.append([t])
     return groups
 
 
-def _group_of(t: Task) -> tuple[str, str, int, int]:
+def group_of(t: Task) -> tuple[str, str, int, int]:
+    """The group of a task: (scene, scenario, target, seed)."""
     return (t.scene, t.scenario, t.target, t.seed)
 
 
@@ -114,7 +115,7 @@ def resolve(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
     plans: list[ScenePlan] = []
     ids: dict[str, list[int]] = {}
     for i, spec in enumerate(cfg.scenes):
-        seed = _house_seed(spec)
+        seed = house_seed(spec)
         try:
             if seed is None:
                 plan = ScenePlan(spec, Path(spec), Scene.load(spec))
@@ -133,7 +134,7 @@ def resolve(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
             ids[spec] = targets
         elif isinstance(t, int):
             if t > len(targets):
-                raise _field_error(
+                raise field_error(
                     "targets", f"asks for {t} targets, scene {spec!r} has {len(targets)}"
                 )
             ids[spec] = targets[:t]
@@ -141,7 +142,7 @@ def resolve(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
             known = set(targets)
             for v in t:
                 if v not in known:
-                    raise _field_error("targets", f"{v} is not a target id of scene {spec!r}")
+                    raise field_error("targets", f"{v} is not a target id of scene {spec!r}")
             ids[spec] = list(t)
         lost = {o.id for o in plan.scene.targets if not o.detectable}
         plan.undetectable = [v for v in ids[spec] if v in lost]
