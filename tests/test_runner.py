@@ -614,3 +614,10 @@ def test_a_sweep_skips_the_targets_marked_undetectable_and_says_how_many(
     assert_ok(res)
     assert [r["target_id"] for r in load_rows(db)] == [ids[1]]
     assert "sweep: skipped 1 targets that no traversable cell can detect" in res.stderr
+    # Its alias for one scene says the same (here: the marked target alone, so no episode).
+    rows = tmp_path / "rows.jsonl"
+    res = run("episode", "batch", "--scene", folder, "--out", rows, "--targets", ids[0],
+              "--methods", "frontier", "--scenarios", "start")  # fmt: skip
+    assert_ok(res)
+    assert res.stdout == "" and rows.read_text() == ""
+    assert "batch: skipped 1 targets that no traversable cell can detect" in res.stderr

@@ -165,3 +165,10 @@ def episode_batch(
         _fail(exc)
     for row in summarise(rows):
         typer.echo(json.dumps(row))
+    lost = [t for t in ids if not sc_obj.object(t).detectable]  # the sweep left them out
+    if lost:
+        typer.echo(
+            f"batch: skipped {len(lost)} targets that no traversable cell can detect "
+            "(marked by connav scene import)",
+            err=True,
+        )
