@@ -3,8 +3,9 @@
 The record (JSON, beside the weights) says what the weights were trained on and with which
 settings, and what they reach on a validation house that is never trained on nor evaluated
 for the docs' figures: the fraction of per-episode teacher histories, per scenario, whose
-object map puts its best cell within 1 m of the target (``evaluate_object_maps``, estimator
-``bearing``, the head's scores, the teacher's 224 px camera).
+object map claims the target within 1 m of it — its best cell there, with positive log-odds
+(``evaluate_object_maps``, estimator ``bearing``, the head's scores, the teacher's 224 px
+camera).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ def validation_figures(
     camera_px: int = 224,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Best cell within 1 m, per scenario, on the house's first ``targets`` targets."""
+    """Maps claiming the target within 1 m, per scenario, on the house's first ``targets``
+    targets."""
     world = WorldConfig()
     world = dataclasses.replace(
         world, camera=dataclasses.replace(world.camera, width_px=camera_px, height_px=camera_px)
