@@ -130,6 +130,9 @@ def test_tiny_or_out_of_shape_images_get_one_clear_error(setup) -> None:  # type
     _, images = target_images([obj], runner.sim.nav, runner.sim.renderer, 0)
     target_reply = decode(proxy.handle(encode(ObjectMapQuery(5, image=encode_image(images[0])))))
     assert isinstance(target_reply, ObjectMapReply)
+    # A target photo may come from any camera: its shape is not held against this one's.
+    wide = decode(proxy.handle(encode(ObjectMapQuery(6, image=_png(64, 300)))))
+    assert isinstance(wide, ObjectMapReply)
 
 
 def test_localize_reply(setup) -> None:  # type: ignore[no-untyped-def]

@@ -149,9 +149,9 @@ class StudentProxy:
             if msg.code is not None:
                 code = msg.code
             else:
-                code = self.matcher.target_code(decode_image(msg.image or b"", self.camera_aspect))[
-                    0
-                ]
+                # A target photo comes from any camera: only its size is checked, not its
+                # shape against this history's camera (as a view's is).
+                code = self.matcher.target_code(decode_image(msg.image or b""))[0]
             return ObjectMapReply(msg.request_id, self.object_map(code))
         if isinstance(msg, LocalizeQuery):
             res = self.localize(decode_image(msg.image, self.camera_aspect))
