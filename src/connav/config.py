@@ -89,6 +89,12 @@ class WorldConfig:
     house: HouseConfig = field(default_factory=HouseConfig)
     target_image: TargetImageConfig = field(default_factory=TargetImageConfig)
 
+    def with_camera_px(self, px: int) -> WorldConfig:
+        """The same world seen by a square camera of ``px`` pixels a side (e.g. a teacher's
+        224 px history)."""
+        cam = dataclasses.replace(self.camera, width_px=px, height_px=px)
+        return dataclasses.replace(self, camera=cam)
+
 
 T = TypeVar("T")
 

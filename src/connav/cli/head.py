@@ -168,8 +168,6 @@ def head_eval(
     ] = "start",
 ) -> None:
     """Object-map figures (AUC, best cell within 1 m, erased control) on teacher trajectories."""
-    import dataclasses
-
     from connav.config import WorldConfig
     from connav.eval.object_map_eval import evaluate_object_maps, evaluate_tour_maps
     from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
@@ -182,11 +180,7 @@ def head_eval(
         scenarios = ["start", "start_goal"] if scenario == "both" else [scenario]
         if scenarios[0] not in ("start", "start_goal"):
             raise ConnavError(f"unknown scenario {scenario!r} (known: start, start_goal, both)")
-        world = WorldConfig()
-        world = dataclasses.replace(
-            world,
-            camera=dataclasses.replace(world.camera, width_px=camera_px, height_px=camera_px),
-        )
+        world = WorldConfig().with_camera_px(camera_px)
         scene = generate_house(house, world)
         ids = [o.id for o in scene.targets][: targets or None]
         backbone = make_backbone(DEFAULT_BACKBONE)

@@ -20,7 +20,6 @@ The maps use estimator ``bearing`` with the head's scores and the teacher map's 
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -28,7 +27,7 @@ from connav.config import WorldConfig
 from connav.data.episodes import SCENARIOS
 from connav.errors import ConnavError
 from connav.eval.object_map_eval import MapScore, evaluate_object_maps, evaluate_tour_maps
-from connav.eval.retrieval import evaluate_retrieval
+from connav.eval.retrieval import evaluate_retrievals
 from connav.perception.cellhead import CellMatcher
 from connav.world.houses import generate_house
 
@@ -79,10 +78,7 @@ def head_report(
     retrieval always takes every target, as its gallery)."""
     measures = check_measures(measures)
     say = progress or (lambda _: None)
-    world = WorldConfig()
-    world = dataclasses.replace(
-        world, camera=dataclasses.replace(world.camera, width_px=camera_px, height_px=camera_px)
-    )
+    world = WorldConfig().with_camera_px(camera_px)
     scene = generate_house(house, world)
     ids = [o.id for o in scene.targets][: targets or None]
     rows: list[dict[str, Any]] = []
@@ -108,18 +104,19 @@ def head_report(
         )
         rows.append(_map_row(house, "tour", "", score))
     if "retrieval" in measures:
+        similarities = {"head": matcher, "cosine": None}
         for px in GALLERY_PX:
-            for similarity in ("head", "cosine"):
-                say(f"house {house}: retrieval, gallery {px} px, {similarity}")
-                res = evaluate_retrieval(
-                    scene,
-                    matcher.backbone,
-                    seed,
-                    world,
-                    control=True,
-                    matcher=matcher if similarity == "head" else None,
-                    gallery_px=px,
-                )
+            say(f"house {house}: retrieval, gallery {px} px")
+            results = evaluate_retrievals(
+                scene,
+                matcher.backbone,
+                seed,
+                list(similarities.values()),
+                world,
+                control=True,
+                gallery_px=px,
+            )
+            for similarity, res in zip(similarities, results):
                 rows.append(
                     {
                         "house": house,

@@ -10,7 +10,6 @@ camera).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -52,10 +51,7 @@ def validation_figures(
 ) -> dict[str, Any]:
     """Maps claiming the target within 1 m, per scenario, on the house's first ``targets``
     targets."""
-    world = WorldConfig()
-    world = dataclasses.replace(
-        world, camera=dataclasses.replace(world.camera, width_px=camera_px, height_px=camera_px)
-    )
+    world = WorldConfig().with_camera_px(camera_px)
     scene = generate_house(house, world)
     ids = [o.id for o in scene.targets][:targets]
     out: dict[str, Any] = {

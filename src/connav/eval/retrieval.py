@@ -13,6 +13,7 @@ erases the object from each target image: what is still retrieved then is the ro
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,11 +64,13 @@ def similarity_ranks(sim: np.ndarray) -> np.ndarray:
 def head_similarities(matcher: CellMatcher, queries: np.ndarray, gallery: np.ndarray) -> np.ndarray:
     """``(Q, G)`` similarities of uint8 query images ``(Q, H, W, 3)`` to gallery images: the
     best cell logit of each gallery image against each query's target code."""
-    t = matcher.target_code(queries)  # (Q, D)
-    c = matcher.view_codes(gallery)  # (G, h, w, D)
-    cells = c.reshape(len(c), -1, c.shape[-1]) @ t.T  # (G, h*w, Q)
-    scale = float(matcher.head.log_scale.detach().exp())
-    return (scale * cells.max(axis=1) - float(matcher.head.bias.detach())).T
+    codes = matcher.view_codes(gallery)  # (G, h, w, D)
+    return np.stack(
+        [
+            matcher.scores(t, codes).reshape(len(codes), -1).max(axis=1)
+            for t in matcher.target_code(queries)
+        ]
+    )
 
 
 def evaluate_retrieval(
@@ -83,10 +86,30 @@ def evaluate_retrieval(
     gallery_px: int | None = None,
 ) -> RetrievalResult:
     """Retrieval over ``scene``'s targets with the backbone's cosine, or with ``matcher``'s
-    head when given (its backbone is then used); ``control`` also scores queries with the
-    object erased from the target image (chance is ``1 / n_queries``). ``gallery_px``: the
-    side of the gallery's close-ups (default: the queries' ``image_config``), e.g. the robot
-    camera's 128 px against 224 px target images."""
+    head when given; ``control`` also scores queries with the object erased from the target
+    image (chance is ``1 / n_queries``). ``gallery_px``: the side of the gallery's close-ups
+    (default: the queries' ``image_config``), e.g. the robot camera's 128 px against 224 px
+    target images."""
+    (res,) = evaluate_retrievals(
+        scene, backbone, seed, [matcher], config, image_config, nav, renderer, control, gallery_px
+    )
+    return res
+
+
+def evaluate_retrievals(
+    scene: Scene,
+    backbone: Backbone,
+    seed: int,
+    matchers: Sequence[CellMatcher | None],
+    config: WorldConfig | None = None,
+    image_config: TargetImageConfig | None = None,
+    nav: NavGrid | None = None,
+    renderer: Renderer | None = None,
+    control: bool = False,
+    gallery_px: int | None = None,
+) -> list[RetrievalResult]:
+    """:func:`evaluate_retrieval` once per entry of ``matchers`` (None: the backbone's cosine)
+    on the same rendered queries, gallery and erased queries."""
     cfg = config or WorldConfig()
     icfg = image_config or cfg.target_image
     renderer = renderer or Renderer(scene)
@@ -105,29 +128,40 @@ def evaluate_retrieval(
             keep.append(i)
             round_images.append(render_closeup(renderer, other, gcfg))
     if not keep:
-        return RetrievalResult(len(targets), 0, 0.0, 0.0, np.zeros(0, dtype=np.int64))
+        empty = RetrievalResult(len(targets), 0, 0.0, 0.0, np.zeros(0, dtype=np.int64))
+        return [empty for _ in matchers]
     gallery = np.stack(round_images)
-
-    def ranks_of(queries: np.ndarray) -> np.ndarray:
-        if matcher is not None:
-            return similarity_ranks(head_similarities(matcher, queries, gallery))
-        return retrieval_ranks(backbone.embed(queries), backbone.embed(gallery))
-
-    ranks = ranks_of(images[keep])
-    erased_top1 = erased_top5 = float("nan")
+    erased = None
     if control:
         erased = np.stack(
             [render_closeup(renderer, views[i], icfg, hide_object=True) for i in keep]
         )
-        erased_ranks = ranks_of(erased)
-        erased_top1 = float(np.mean(erased_ranks == 0))
-        erased_top5 = float(np.mean(erased_ranks < 5))
-    return RetrievalResult(
-        n_targets=len(targets),
-        n_queries=len(keep),
-        top1=float(np.mean(ranks == 0)),
-        top5=float(np.mean(ranks < 5)),
-        ranks=ranks,
-        erased_top1=erased_top1,
-        erased_top5=erased_top5,
-    )
+    out = []
+    for matcher in matchers:
+        ranks = _ranks(matcher, backbone, images[keep], gallery)
+        erased_top1 = erased_top5 = float("nan")
+        if erased is not None:
+            erased_ranks = _ranks(matcher, backbone, erased, gallery)
+            erased_top1 = float(np.mean(erased_ranks == 0))
+            erased_top5 = float(np.mean(erased_ranks < 5))
+        out.append(
+            RetrievalResult(
+                n_targets=len(targets),
+                n_queries=len(keep),
+                top1=float(np.mean(ranks == 0)),
+                top5=float(np.mean(ranks < 5)),
+                ranks=ranks,
+                erased_top1=erased_top1,
+                erased_top5=erased_top5,
+            )
+        )
+    return out
+
+
+def _ranks(
+    matcher: CellMatcher | None, backbone: Backbone, queries: np.ndarray, gallery: np.ndarray
+) -> np.ndarray:
+    """Each query's own gallery image's rank, by the head (``matcher``) or the cosine."""
+    if matcher is not None:
+        return similarity_ranks(head_similarities(matcher, queries, gallery))
+    return retrieval_ranks(backbone.embed(queries), backbone.embed(gallery))
