@@ -507,3 +507,33 @@ def test_probability_is_kept_until_the_next_view_and_read_only() -> None:
     om.add_view(wall(5.0), SE2(0.0, 0.0, math.pi), 0.2)
     q = om.probability()
     assert q is not p and not np.array_equal(q, p)
+
+
+@fast
+@given(
+    st.integers(0, 10_000),
+    st.sampled_from([(1, 1), (2, 4), (4, 4), (3, 5), (7, 7)]),
+    st.floats(0.0, 1.0),
+)
+def test_block_medians_are_each_blocks_median_of_its_finite_ranges(
+    seed: int, shape: tuple[int, int], inf_share: float
+) -> None:
+    from connav.mapping.object_map import _block_medians
+
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    image = rng.uniform(0.2, 5.0, size=(28, 35)).round(1)  # ties, as real ranges have
+    image[rng.random(image.shape) < inf_share] = np.inf
+    rows = np.linspace(0, 28, h + 1).round().astype(int)
+    cols = np.linspace(0, 35, w + 1).round().astype(int)
+    for hh, ww in ((28, 35), (28, 28)):  # blocks unequal, and equal where 28 divides
+        img = image[:hh, :ww]
+        cols = np.linspace(0, ww, w + 1).round().astype(int)
+        expect = np.full(shape, np.inf)
+        for i in range(h):
+            for j in range(w):
+                block = img[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
+                finite = block[np.isfinite(block)]
+                if len(finite):
+                    expect[i, j] = np.median(finite)
+        assert np.array_equal(_block_medians(img, h, w), expect)

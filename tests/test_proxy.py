@@ -157,3 +157,59 @@ def test_the_proxy_needs_depth(setup, tmp_path: Path) -> None:  # type: ignore[n
 
     with pytest.raises(ConnavError, match="depth"):
         StudentProxy(load_history(out), runner.matcher)
+
+
+def _reference_reply(history, matcher, code, proxy):  # type: ignore[no-untyped-def]
+    """The proxy's reply built the slow way: every view added to an ObjectMap one by one."""
+    from scipy.special import expit
+
+    from connav.mapping.codec import sparsify
+    from connav.mapping.object_map import ObjectMap
+
+    om = ObjectMap(proxy.grid, history.camera, proxy.map_config)
+    codes = matcher.view_codes(history.rgb)
+    for i in range(len(history)):
+        om.add_view(history.depth_m[i], history.pose(i), matcher.scores(code, codes[i]))
+    lo = om.logodds()
+    return lo, sparsify(np.where(om.covered(), expit(lo), 0.0), proxy.grid, proxy.top_k, 0.5)
+
+
+def test_the_answer_equals_the_map_built_view_by_view(setup, house) -> None:  # type: ignore[no-untyped-def]
+    """Several targets on two histories (both scenarios): the precomputed answer is the same
+    map as adding each view to an object map, to float rounding, and the same reply."""
+    runner, _target, _folder = setup
+    compared = 0
+    for scenario in ("start", "start_goal"):
+        target = house.scene.targets[1].id
+        ep = make_episode(house.scene, runner.sim.nav, runner.sim.renderer, target, scenario, 0)
+        history = runner.teacher_history(ep, 224)
+        proxy = StudentProxy(history, runner.matcher)
+        for obj in house.scene.targets[:3]:
+            code = runner.target_code(obj.id)
+            lo_ref, ref = _reference_reply(history, runner.matcher, code, proxy)
+            sims = runner.matcher.scores(code, proxy.codes)
+            lo, _covered = proxy.answers.views.logodds(sims)
+            np.testing.assert_allclose(lo, lo_ref, atol=1e-4)
+            got = proxy.object_map(code)
+            assert np.array_equal(got.indices, ref.indices)
+            np.testing.assert_allclose(got.values, ref.values, atol=1e-5)
+            compared += int(len(ref.indices) > 0)
+    assert compared >= 3  # the comparison saw real peaks, not only empty replies
+
+
+def test_view_geometry_is_cached_next_to_the_history(setup, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from connav.mapping.object_map import ObjectMap
+
+    runner, target, folder = setup
+    first = StudentProxy(load_history(folder), runner.matcher)
+    assert len(list((folder / ".connav").glob("views-*.npz"))) == 1
+
+    def boom(*_a: object, **_k: object) -> None:
+        raise AssertionError("the view geometry was recomputed")
+
+    monkeypatch.setattr(ObjectMap, "view_geometry", boom)
+    again = StudentProxy(load_history(folder), runner.matcher)
+    code = runner.target_code(target)
+    a, b = first.object_map(code), again.object_map(code)
+    assert np.array_equal(a.indices, b.indices)
+    np.testing.assert_allclose(a.values, b.values, atol=1e-3)  # codes are float16 on disk

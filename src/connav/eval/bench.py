@@ -9,7 +9,7 @@ import shutil
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -189,8 +189,7 @@ def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
 
     assert isinstance(scene, Scene)
     runner = EpisodeRunner(scene)
-    n = 300 if quick else 1000
-    poses = teacher_tour(runner.sim.nav, 0)[:n]
+    poses = teacher_tour(runner.sim.nav, 0)[:1000]
     cam = dataclasses.replace(runner.config.camera, width_px=224, height_px=224)
     history = record_history(runner.sim.renderer, poses, cam)
     proxy = StudentProxy(history, runner.matcher)
@@ -207,8 +206,46 @@ def _proxy_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
             f"reply median {int(np.median(sizes))} B (min {min(sizes)}, max {max(sizes)}) "
             f"for 20 targets; dense float32 map {dense // 1024} KB",
         ),
+        *_answer_cost_by_length(proxy, codes, (100, 300, 3000) if quick else HISTORY_LENGTHS),
         *network_benchmarks(proxy, codes, history.rgb[:: max(1, len(history) // 20)], quick),
     ]
+
+
+#: History lengths of the answer's cost curve; beyond the tour's 1,000 views the tour repeats.
+HISTORY_LENGTHS = (100, 300, 3000, 10_000)
+
+
+def _answer_cost_by_length(
+    proxy: object, codes: list[np.ndarray], lengths: tuple[int, ...]
+) -> list[BenchResult]:
+    """The object-map answer (:class:`~connav.transfer.proxy.MapAnswers`, as the proxy
+    answers) over the first ``n`` views of the proxy's history; longer than the history, the
+    history driven again (its views repeated in order: as many map entries as new views)."""
+    from connav.mapping.object_map import StackedViews
+    from connav.transfer.proxy import MapAnswers, StudentProxy
+
+    assert isinstance(proxy, StudentProxy)
+    geometries = proxy.geometries()
+    out = []
+    for n in lengths:
+        index = np.arange(n) % len(geometries)
+        views = StackedViews(proxy.grid, proxy.map_config, [geometries[i] for i in index])
+        answers = MapAnswers(proxy.matcher, proxy.codes[index], views, proxy.top_k)
+        queue = iter(codes * 10)
+
+        def answer(a: MapAnswers = answers, q: Iterator[np.ndarray] = queue) -> object:
+            return a.query(next(q))
+
+        note = "history repeated" if n > len(geometries) else "first views of the history"
+        out.append(
+            _result(
+                f"proxy object-map answer ({n}-view history)",
+                time_it(answer, len(codes)),
+                f"{note}; {len(views.block_range)} views",
+            )
+        )
+        del views, answers
+    return out
 
 
 NETWORK_CLIENTS = (1, 4, 16)

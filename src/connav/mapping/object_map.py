@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 from scipy.special import expit
 
 from connav.config import CameraConfig
@@ -87,6 +88,29 @@ def evidence(sims: np.ndarray, cfg: ObjectMapConfig, mu: float, sd: float) -> np
     else:
         z = (sims - mu) / sd - cfg.offset_sd
     return np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
+
+
+def _block_medians(horizontal: np.ndarray, h: int, w: int) -> np.ndarray:
+    """``(h, w)`` median of the finite ranges [m] inside each feature cell's block of the
+    ``(H, W)`` image (``inf`` where a block has none): where a feature cell's evidence goes."""
+    rows = np.linspace(0, horizontal.shape[0], h + 1).round().astype(int)
+    cols = np.linspace(0, horizontal.shape[1], w + 1).round().astype(int)
+    out = np.full((h, w), np.inf)
+    if horizontal.shape[0] % h == 0 and horizontal.shape[1] % w == 0:
+        # Equal blocks: sort each once (inf last) and take the middle of its finite values.
+        blocks = horizontal.reshape(h, rows[1], w, cols[1]).transpose(0, 2, 1, 3).reshape(h, w, -1)
+        ranked = np.sort(blocks, axis=2)
+        n = np.isfinite(ranked).sum(axis=2)
+        lo = np.take_along_axis(ranked, np.maximum(n - 1, 0)[..., None] // 2, axis=2)[..., 0]
+        hi = np.take_along_axis(ranked, (n // 2)[..., None], axis=2)[..., 0]
+        return np.where(n > 0, (lo + hi) / 2, out)
+    for i in range(h):
+        for j in range(w):
+            block = horizontal[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
+            finite = block[np.isfinite(block)]
+            if len(finite):
+                out[i, j] = np.median(finite)
+    return out
 
 
 @dataclass(frozen=True)
@@ -190,16 +214,7 @@ class ObjectMap:
         col = np.floor(0.5 * w_px - focal * np.tan(bearing)).astype(np.int64).clip(0, w_px - 1)
         surf = np.minimum(rng_col[col], cfg.radius_m)
         h, w = feature_shape
-        # The median surface range inside each feature cell's block: where its evidence goes.
-        rows = np.linspace(0, self.camera.height_px, h + 1).round().astype(int)
-        cols = np.linspace(0, self.camera.width_px, w + 1).round().astype(int)
-        block_range = np.full((h, w), np.inf)
-        for i in range(h):
-            for j in range(w):
-                block = horizontal[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
-                finite = block[np.isfinite(block)]
-                if len(finite):
-                    block_range[i, j] = np.median(finite)
+        block_range = _block_medians(horizontal, h, w)
         linear = (cells[:, 0] * self.grid.cols + cells[:, 1]).astype(np.int64)
         return ViewGeometry(linear, dist, (col * w) // w_px, surf, block_range)
 
@@ -301,10 +316,32 @@ class ObjectMap:
         return (int(r), int(c))
 
 
+def _argmax_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.argmax(s, axis=1)`` and the maxima of ``(N, h, w)`` values (the first of equal
+    maxima), one vectorised pass per row: faster than argmax along a short strided axis."""
+    best = s[:, 0, :].copy()
+    best_row = np.zeros(best.shape, dtype=np.int64)
+    for r in range(1, s.shape[1]):
+        better = s[:, r, :] > best
+        best[better] = s[:, r, :][better]
+        best_row[better] = r
+    return best_row, best
+
+
 class StackedViews:
     """The geometry of many views stacked once, so that the map of any query is a few
     vectorised steps (the proxy's path: one history, many targets). ``logodds(sims)`` equals
-    adding every view to an :class:`ObjectMap` with the same config (a test checks it)."""
+    adding every view to an :class:`ObjectMap` with the same config, to float rounding (a test
+    checks it).
+
+    What does not depend on the target is computed here, once. For ``bearing`` a query's map
+    is a constant (the "seen free" evidence, −``free_evidence`` per covering view) plus, for
+    each (view, feature column), the column's evidence on the cells near the range of its best
+    feature cell. Entries are grouped by (view, column) and sorted by distance, so those cells
+    are one contiguous run for each of the column's ``h`` feature cells: its start and length
+    are stored, and a query gathers one run per column and adds it up (``np.bincount``). For
+    ``paper`` the map is a sparse (cells × views) matrix times the views' evidence.
+    """
 
     def __init__(
         self, grid: GridSpec, config: ObjectMapConfig, geometries: list[ViewGeometry]
@@ -313,18 +350,45 @@ class StackedViews:
             raise ConnavError("no views to stack")
         self.grid = grid
         self.config = config
+        size = grid.rows * grid.cols
         n = [len(g.cells) for g in geometries]
-        self.view = np.repeat(np.arange(len(geometries), dtype=np.int32), n)
-        self.cells = np.concatenate([g.cells for g in geometries]).astype(np.int64)
-        self.dist = np.concatenate([g.dist for g in geometries]).astype(np.float32)
-        self.feat_col = np.concatenate([g.feat_col for g in geometries]).astype(np.int32)
-        self.surf = np.concatenate([g.surf for g in geometries]).astype(np.float32)
+        view = np.repeat(np.arange(len(geometries), dtype=np.int64), n)
+        cells = np.concatenate([g.cells for g in geometries]).astype(np.int64)
+        dist = np.concatenate([g.dist for g in geometries]).astype(np.float32)
+        feat_col = np.concatenate([g.feat_col for g in geometries]).astype(np.int64)
+        surf = np.concatenate([g.surf for g in geometries]).astype(np.float32)
         self.block_range = np.stack([g.block_range for g in geometries]).astype(np.float32)
         band = config.surface_band_m
-        self._seen_free = self.dist < self.surf - band
-        self._paper_keep = self.dist <= self.surf + band
-        # One flat index into the (N, w) per-column arrays: a single gather per query.
-        self._view_col = self.view.astype(np.int64) * self.block_range.shape[2] + self.feat_col
+        if config.estimator == "paper":
+            keep = dist <= surf + band
+            self._paper = sparse.csr_matrix(
+                (np.ones(int(keep.sum())), (cells[keep], view[keep])),
+                shape=(size, len(geometries)),
+            )
+            self._covered = np.bincount(cells[keep], minlength=size) > 0
+            return
+        _, h, w = self.block_range.shape
+        column = view * w + feat_col  # the (view, column) group of each entry
+        order = np.lexsort((dist, column))
+        column, cells, dist = column[order], cells[order], dist[order]
+        seen_free = dist < surf[order] - band
+        self._cells = cells
+        # A seen-free cell that also gets a column's evidence gets that instead of −free.
+        self._free_back = np.where(seen_free, config.free_evidence, 0.0)
+        self._free_lo = -config.free_evidence * np.bincount(cells[seen_free], minlength=size)
+        self._covered = np.bincount(cells[seen_free], minlength=size) > 0
+        groups = len(geometries) * w
+        first = np.searchsorted(column, np.arange(groups))
+        self._run_start = np.empty((groups, h), dtype=np.int64)
+        self._run_len = np.empty((groups, h), dtype=np.int64)
+        flat_range = self.block_range.transpose(0, 2, 1).reshape(groups, h)
+        for r in range(h):
+            # The same test as ObjectMap.add_view's, entry by entry: contiguous in distance.
+            target_range = np.minimum(flat_range[column, r], config.radius_m)
+            at_target = np.abs(dist - target_range) <= band
+            before = ~at_target & (dist < target_range)
+            self._run_start[:, r] = first + np.bincount(column[before], minlength=groups)
+            self._run_len[:, r] = np.bincount(column[at_target], minlength=groups)
 
     def __len__(self) -> int:
         return len(self.block_range)
@@ -334,27 +398,24 @@ class StackedViews:
 
     def logodds(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(logodds, covered)`` on the grid for ``(N, h, w)`` similarities."""
-        cfg = self.config
         s = np.asarray(sims, dtype=np.float32)
         if s.ndim != 3 or s.shape[0] != len(self) or s.shape[1:] != self.block_range.shape[1:]:
             raise ValueError(f"similarities {s.shape} do not match the stacked views")
-        size = self.grid.rows * self.grid.cols
-        if cfg.estimator == "paper":
-            g = self._g(s.reshape(len(s), -1).max(axis=1))
-            keep = self._paper_keep
-            weights = g[self.view[keep]]
-        else:
-            best_row = np.argmax(s, axis=1)  # (N, w)
-            flat = np.take_along_axis(s, best_row[:, None, :], axis=1)[:, 0, :]
-            place = np.take_along_axis(self.block_range, best_row[:, None, :], axis=1)[:, 0, :]
-            target_range = np.minimum(place.ravel()[self._view_col], cfg.radius_m)
-            at_target = np.abs(self.dist - target_range) <= cfg.surface_band_m
-            keep = at_target | self._seen_free
-            g = self._g(flat)
-            ev = np.where(at_target, g.ravel()[self._view_col], -cfg.free_evidence)
-            weights = ev[keep]
-        cells = self.cells[keep]
-        lo = np.bincount(cells, weights=weights, minlength=size).reshape(self.grid.shape)
-        covered = np.zeros(size, dtype=bool)
+        if self.config.estimator == "paper":
+            lo = self._paper @ self._g(s.reshape(len(s), -1).max(axis=1))
+            return lo.reshape(self.grid.shape).astype(np.float32), self._covered.reshape(
+                self.grid.shape
+            )
+        best_row, best = _argmax_rows(s)
+        g = self._g(best).ravel()
+        run = np.arange(len(g)) * s.shape[1] + best_row.ravel()
+        start, length = self._run_start.ravel()[run], self._run_len.ravel()[run]
+        # One index array over all the runs: each run's start, then +1 along it.
+        offset = np.cumsum(length) - length
+        index = np.repeat(start - offset, length) + np.arange(int(length.sum()))
+        cells = self._cells[index]
+        weights = np.repeat(g, length) + self._free_back[index]
+        lo = self._free_lo + np.bincount(cells, weights=weights, minlength=len(self._free_lo))
+        covered = self._covered.copy()
         covered[cells] = True
-        return lo.astype(np.float32), covered.reshape(self.grid.shape)
+        return lo.reshape(self.grid.shape).astype(np.float32), covered.reshape(self.grid.shape)

@@ -1,8 +1,9 @@
 """The student proxy: a plug-in on the teacher that reads its history and answers two queries.
 
 ``StudentProxy(history, matcher, localizer)`` structures the history once — the cell head's
-codes of every view (cached next to a history folder in ``.connav/``, keyed by the head and
-the files' hashes) and each view's coverage geometry — and then answers:
+codes of every view (keyed by the head and the image files' hashes) and what each view
+covers (keyed by the depth files, poses, camera and map settings), both cached next to a
+history folder in ``.connav/`` — and then answers (:class:`MapAnswers`):
 
 * **object map**: a target code (or image) → the query-based object map over the teacher's
   history, in the teacher's frame, sparsified (top ``top_k`` cells with p ≥ 0.5);
@@ -18,6 +19,7 @@ import dataclasses
 import hashlib
 import io
 import math
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -33,6 +35,7 @@ from connav.mapping.object_map import (
     ObjectMap,
     ObjectMapConfig,
     StackedViews,
+    ViewGeometry,
 )
 from connav.perception.cellhead import CellMatcher
 from connav.transfer.images import MAX_IMAGE_SIDE_PX, ImageError, decode_image, encode_image
@@ -54,6 +57,7 @@ __all__ = [
     "MAX_IMAGE_SIDE_PX",
     "ImageError",
     "Localizer",
+    "MapAnswers",
     "StudentProxy",
     "decode_image",
     "encode_image",
@@ -62,6 +66,36 @@ __all__ = [
 
 class Localizer(Protocol):
     def localize(self, image: np.ndarray) -> LocalizeResult: ...
+
+
+class MapAnswers:
+    """The object map of any target over one history, from what was computed once for all
+    targets: the view codes as one ``(views × cells, D)`` matrix and the views' stacked
+    geometry (:class:`~connav.mapping.object_map.StackedViews`). A query is one
+    matrix-vector product (the head's scores of every view cell), a clip (the evidence), a
+    gather-and-add over the cells the evidence goes to, and the top ``top_k`` cells."""
+
+    def __init__(
+        self, matcher: CellMatcher, codes: np.ndarray, views: StackedViews, top_k: int
+    ) -> None:
+        if len(codes) != len(views):
+            raise ValueError(f"{len(codes)} views' codes for {len(views)} stacked views")
+        self.matcher = matcher
+        self.views = views
+        self.top_k = top_k
+        self._shape = codes.shape[:3]
+        self._matrix = np.ascontiguousarray(codes.reshape(-1, codes.shape[-1]), dtype=np.float32)
+
+    def query(self, unit_code: np.ndarray) -> SparseMap:
+        """The sparse map of a unit target code (checked by the caller)."""
+        sims = self.matcher.scores(unit_code, self._matrix).reshape(self._shape)
+        lo, covered = self.views.logodds(sims)
+        # Only covered cells near or above even odds can reach the reply's threshold (0.5):
+        # the sigmoid is taken there alone, every other cell is 0 (below it either way).
+        near = covered & (lo > -1e-3)
+        prob = np.zeros(lo.shape, dtype=np.float32)
+        prob[near] = expit(lo[near])
+        return sparsify(prob, self.views.grid, self.top_k, 0.5)
 
 
 class StudentProxy:
@@ -86,16 +120,8 @@ class StudentProxy:
         self.grid = GridSpec.covering(xy.min(axis=0), xy.max(axis=0), 0.1, margin_m)
         self.map_config = map_config or TEACHER_MAP_CONFIG
         self.codes = self._codes()
-        shape = self.codes.shape[1:3]
-        om = ObjectMap(self.grid, history.camera, self.map_config)
-        depth = history.depth_m
-        self.views = StackedViews(
-            self.grid,
-            self.map_config,
-            [
-                om.view_geometry(depth[i], history.pose(i), (shape[0], shape[1]))
-                for i in range(len(history))
-            ],
+        self.answers = MapAnswers(
+            matcher, self.codes, StackedViews(self.grid, self.map_config, self.geometries()), top_k
         )
 
     # ------------------------------------------------------------------ structuring
@@ -107,6 +133,32 @@ class StudentProxy:
         h.update(repr(sorted(dataclasses.asdict(self.matcher.head.config).items())).encode())
         self.history.hash_images_into(h)
         return h.hexdigest()[:16]
+
+    def geometries(self) -> list[ViewGeometry]:
+        """What each view covers on the proxy's grid (cached next to a history folder, keyed
+        by its depth images, poses, camera, grid and map settings)."""
+        h, w = self.codes.shape[1:3]
+        path = None
+        if self.history.folder is not None and self.history.depth_paths is not None:
+            key = hashlib.sha256()
+            for p in self.history.depth_paths:
+                key.update(p.name.encode())
+                key.update(hashlib.sha256(p.read_bytes()).digest())
+            key.update(np.ascontiguousarray(self.history.poses, dtype=np.float64).tobytes())
+            key.update(repr((self.history.camera, self.grid, self.map_config, h, w)).encode())
+            path = self.history.folder / ".connav" / f"views-{key.hexdigest()[:16]}.npz"
+            if path.is_file():
+                return _read_geometries(path)
+        om = ObjectMap(self.grid, self.history.camera, self.map_config)
+        depth = self.history.depth_m
+        assert depth is not None  # checked in __init__
+        geometries = [
+            om.view_geometry(depth[i], self.history.pose(i), (h, w)) for i in range(len(depth))
+        ]
+        if path is not None:
+            path.parent.mkdir(exist_ok=True)
+            atomic_write_many({path: _geometry_bytes(geometries)})
+        return geometries
 
     def _codes(self) -> np.ndarray:
         folder = self.history.folder
@@ -134,10 +186,8 @@ class StudentProxy:
         norm = float(np.linalg.norm(code))
         if not math.isfinite(norm) or norm < 1e-6:
             raise MessageError("target code must be a non-zero finite vector")
-        sims = self.matcher.scores(code / norm, self.codes)
-        lo, covered = self.views.logodds(sims)
-        prob = np.where(covered, expit(lo), 0.0)
-        return sparsify(prob, self.grid, self.top_k, 0.5)
+        # One matrix-vector product over every view cell (BLAS), then back to (N, h, w).
+        return self.answers.query(code / norm)
 
     def localize(self, image: np.ndarray) -> LocalizeResult:
         if self.localizer is None:
@@ -170,3 +220,26 @@ class StudentProxy:
             return encode(self.answer(msg))
         except (MessageError, ImageError) as exc:
             return encode(ErrorReply(rid, str(exc)))
+
+
+_GEOMETRY_FIELDS = ("cells", "dist", "feat_col", "surf")
+
+
+def _geometry_bytes(geometries: list[ViewGeometry]) -> bytes:
+    buf = io.BytesIO()
+    arrays = {f: np.concatenate([getattr(g, f) for g in geometries]) for f in _GEOMETRY_FIELDS}
+    arrays["counts"] = np.array([len(g.cells) for g in geometries], dtype=np.int64)
+    arrays["block_range"] = np.stack([g.block_range for g in geometries])
+    np.savez(buf, allow_pickle=False, **arrays)
+    return buf.getvalue()
+
+
+def _read_geometries(path: Path) -> list[ViewGeometry]:
+    with np.load(path) as z:
+        ends = np.cumsum(z["counts"])[:-1]
+        cells, dist, feat_col, surf = (np.split(z[f], ends) for f in _GEOMETRY_FIELDS)
+        block_range = z["block_range"]
+        return [
+            ViewGeometry(cells[i], dist[i], feat_col[i], surf[i], block_range[i])
+            for i in range(len(block_range))
+        ]
