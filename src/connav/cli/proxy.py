@@ -48,10 +48,17 @@ def proxy_serve(
     deadline_s: Annotated[
         float, typer.Option(help="An answer computed later than this (seconds) is an error reply.")
     ] = 2.0,
+    workers: Annotated[
+        int, typer.Option(help="Threads computing answers (students are served round-robin).")
+    ] = 2,
+    queue: Annotated[
+        int, typer.Option(help="Requests waiting for a worker; one more gets a 'busy' error reply.")
+    ] = 64,
 ) -> None:
     """Answer students' object-map and localize queries on a history (its learned localiser
-    trains on the first start, then is reused from HISTORY/.connav). Prints the bound endpoint
-    as JSON on stdout, one JSON log line per request on stderr; SIGTERM or Ctrl-C stops it."""
+    trains on the first start, then is reused from HISTORY/.connav) with --workers threads.
+    Prints the bound endpoint as JSON on stdout, one JSON log line per request on stderr;
+    SIGTERM or Ctrl-C stops it."""
     import logging
     import signal
 
@@ -59,13 +66,20 @@ def proxy_serve(
     from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
     from connav.perception.cellhead import CellMatcher
     from connav.transfer.localizers import learned_localizer
-    from connav.transfer.network import LOG, ProxyServer, ServerKeys, parse_endpoint
+    from connav.transfer.network import (
+        LOG,
+        ProxyServer,
+        ServerKeys,
+        check_pool_options,
+        parse_endpoint,
+    )
     from connav.transfer.proxy import StudentProxy
 
     try:
         parse_endpoint(bind, "--bind", bind=True)
         if not (math.isfinite(deadline_s) and deadline_s > 0):
             raise ConnavError(f"--deadline-s must be > 0, got {deadline_s}")
+        check_pool_options(workers, queue)
         if (key is None) != (allow is None):
             raise ConnavError("give both --key and --allow, or neither")
         keys = ServerKeys.load(key, allow) if key is not None and allow is not None else None
@@ -81,12 +95,12 @@ def proxy_serve(
         LOG.info(json.dumps({"event": "loading", "history": str(history), "views": len(h)}))
         proxy = StudentProxy(h, CellMatcher(make_backbone(DEFAULT_BACKBONE)))
         proxy.localizer = learned_localizer(h)  # as `connav history localizer`
-        server = ProxyServer(proxy, bind, keys, deadline_s)
+        server = ProxyServer(proxy, bind, keys, deadline_s, workers=workers, queue_size=queue)
     except (ConnavError, OSError) as exc:
         _fail(exc)
 
     def stop(_signum: int, _frame: object) -> None:
-        server.stop_event.set()  # the loop sees it within 0.1 s and closes everything
+        server.stop_event.set()  # the loop sees it within 0.1 s, winds down, closes everything
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)

@@ -8,8 +8,11 @@ Place classes (the paper's): the teacher's view poses binned on a 1 m grid × 45
 :class:`SyntheticLocalizer` is the paper's experiment device; it **reads ground truth** (the
 student view's true pose in the teacher's frame, from a callback the simulator side supplies).
 With probability ``1 − P^E`` its top-1 answer is the oracle's class, otherwise a uniformly
-random *other* known class (so the measured top-1 failure rate is P^E). A view whose true class
-the teacher never visited is ``novel``. The other N − 1 hypotheses are the known classes
+random *other* known class (so the measured top-1 failure rate is P^E). Its draws come from
+one ``numpy.random.Generator``, two per call under a lock: a served proxy's concurrent
+students take them in the order their requests reach the localiser (about their arrival),
+so one student's episode alone is bit-identical to the in-process one, several at once are
+not. A view whose true class the teacher never visited is ``novel``. The other N − 1 hypotheses are the known classes
 nearest to the top-1 class (position, then heading): the confusions a place classifier makes
 are mostly with neighbouring places. Scores are ``1/rank``, normalised to sum to 1.
 
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -155,8 +159,15 @@ class SyntheticLocalizer:
         self.true_view_in_teacher = true_view_in_teacher
         self.rng = rng
         self.top_n = top_n
+        # A served proxy calls this from several worker threads: one call's two draws must
+        # stay together, so concurrent calls take their draws in the order they get the lock.
+        self._lock = threading.Lock()
 
     def localize(self, image: np.ndarray | None = None) -> LocalizeResult:
+        with self._lock:  # cheap (no CNN): the ground-truth callback is serialised too
+            return self._localize(image)
+
+    def _localize(self, image: np.ndarray | None) -> LocalizeResult:
         pose = self.true_view_in_teacher(image)
         truth = None if pose is None else self.places.place_of(pose)
         if truth is None:
@@ -196,14 +207,20 @@ class LearnedLocalizer:
         self.classifier = classifier
         self.verifier = verifier
         self.top_n = top_n
+        # OpenCV's algorithm objects (the verifier's ORB) may not be shared between threads;
+        # the classifier (torch inference, eval mode) may, so only the check is serialised.
+        self._verify_lock = threading.Lock()
 
     def localize(self, image: np.ndarray | None = None) -> LocalizeResult:
         if image is None:
             raise ConnavError("the learned localiser needs the query image")
         p = self.classifier.probabilities(image)[0]
         order = np.argsort(-p, kind="stable")[: self.top_n]
-        if self.verifier is not None and not self.verifier.verify(image, int(order[0])):
-            return LocalizeResult(())
+        if self.verifier is not None:
+            with self._verify_lock:
+                verified = self.verifier.verify(image, int(order[0]))
+            if not verified:
+                return LocalizeResult(())
         return LocalizeResult(
             tuple(Hypothesis(SE2(*self.places.poses[k]), float(p[k])) for k in order.tolist())
         )

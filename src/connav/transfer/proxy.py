@@ -162,7 +162,9 @@ class StudentProxy:
         )
 
     def handle(self, request: bytes) -> bytes:
-        """One request → one reply, never raising for a bad request."""
+        """One request → one reply, never raising for a bad request. Safe to call from several
+        threads at once (a served proxy's workers): the structured history is only read, the
+        localisers lock what they share."""
         rid = 0
         try:
             msg = decode(request)
