@@ -82,6 +82,16 @@ def test_episode_run_proposed(scene_dir: Path, tmp_path: Path) -> None:
                  "unknown localizer", absent=(tmp_path / "g",))  # fmt: skip
 
 
+def test_localizer_eval_refuses_bad_query_encodings(scene_dir: Path) -> None:
+    for bad, words in (
+        ("128", "must be PX:QUALITY"),
+        ("12:50", "an image side must be 16"),
+        ("128:75:gif", "unknown image format 'gif'"),
+        ("a:b", "must be PX:QUALITY"),
+    ):
+        assert_error(run("localizer-eval", "--scene", scene_dir, "--query-encoding", bad), words)
+
+
 @pytest.mark.slow
 def test_episode_run_learned_localizer(scene_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "ep"

@@ -119,5 +119,55 @@ def test_image_codec_refuses_tiny_huge_and_out_of_shape_images() -> None:
     ):
         check_image_size(32, 64, camera_aspect=1.0)
     check_image_size(32, 64, camera_aspect=0.5)  # the camera's own shape
-    with pytest.raises(ImageError, match="not a PNG/JPEG image"):
+    with pytest.raises(ImageError, match="not a PNG/JPEG/WebP image"):
         decode_image(b"not an image")
+
+
+@given(
+    st.integers(16, 200),
+    st.integers(16, 200),
+    st.sampled_from([None, 16, 33, 96]),
+    st.sampled_from(["jpeg", "webp"]),
+    st.integers(1, 95),
+)
+@settings(max_examples=30, deadline=None)
+def test_image_encodings_round_trip_to_their_size(
+    w: int, h: int, side: int | None, fmt: str, quality: int
+) -> None:
+    """An encoded view decodes to the size asked (its longer side scaled to ``side_px``,
+    the aspect kept to a pixel) in the format named; flat colours survive lossy coding."""
+    from connav.transfer.images import ImageEncoding, ImageError, decode_image
+
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:, : w // 2] = (200, 40, 40)
+    rgb[:, w // 2 :] = (30, 160, 220)
+    enc = ImageEncoding(quality, side, fmt)
+    if side is not None and round(min(w, h) * side / max(w, h)) < 16:
+        with pytest.raises(ImageError, match="under 16 px a side"):
+            enc.encode(rgb)  # the encoder refuses what a proxy would
+        return
+    data = enc.encode(rgb)
+    assert data[:4] == (b"RIFF" if fmt == "webp" else b"\xff\xd8\xff\xe0")
+    out = decode_image(data)
+    if side is None:
+        assert out.shape == rgb.shape
+    else:
+        scale = side / max(w, h)
+        assert max(out.shape[:2]) == side
+        assert abs(out.shape[1] - w * scale) <= 1 and abs(out.shape[0] - h * scale) <= 1
+    # The middle of each half keeps its colour (to coding noise).
+    mid = out[out.shape[0] // 2]
+    assert np.abs(mid[1].astype(int) - (200, 40, 40)).max() < 60 or quality < 10
+
+
+def test_bad_image_encodings_are_refused() -> None:
+    from connav.transfer.images import ImageEncoding, ImageError
+
+    for kwargs, words in (
+        ({"fmt": "gif"}, "unknown image format 'gif'"),
+        ({"quality": 0}, "quality must be in 1..95"),
+        ({"quality": 96}, "quality must be in 1..95"),
+        ({"side_px": 8}, "an image side must be 16..2048 px"),
+    ):
+        with pytest.raises(ImageError, match=words):
+            ImageEncoding(**kwargs)  # type: ignore[arg-type]

@@ -84,3 +84,97 @@ def test_bad_transfer_config_is_refused() -> None:
         TransferConfig(p_error=1.5)
     with pytest.raises(ConnavError, match="unknown localizer"):
         TransferConfig(localizer="gps")
+
+
+class _Recorder:
+    """The real in-process transport, keeping each localize request and its reply."""
+
+    def __init__(self, proxy) -> None:  # type: ignore[no-untyped-def]
+        from connav.transfer.transport import InProcessTransport
+
+        self.inner = InProcessTransport(proxy)
+        self.localize: list[tuple[object, object]] = []
+
+    @property
+    def bytes_up(self) -> int:
+        return self.inner.bytes_up
+
+    @property
+    def bytes_down(self) -> int:
+        return self.inner.bytes_down
+
+    def request(self, data: bytes) -> bytes | None:
+        from connav.transfer.messages import LocalizeQuery, decode
+
+        reply = self.inner.request(data)
+        msg = decode(data)
+        if isinstance(msg, LocalizeQuery) and reply is not None:
+            self.localize.append((msg, decode(reply)))
+        return reply
+
+
+def test_the_default_student_localises_frugally(runner, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Default ``LocalizeConfig``: views sent as WebP at the camera's size, up to 8 at the
+    start and one at a sub-goal, none from where a view was answered ``novel`` already
+    (0.5 m, 22.5°), and none after the first alignment while the robot stays near it; the
+    every-view rule sends more bytes."""
+    import dataclasses
+    import math
+
+    import connav.eval.episode as episode_module
+    from connav.agent import LOCALIZE_EVERY_VIEW, LocalizeConfig
+    from connav.transfer.images import decode_image
+
+    recorders: list[_Recorder] = []
+
+    def recording(proxy):  # type: ignore[no-untyped-def]
+        recorders.append(_Recorder(proxy))
+        return recorders[-1]
+
+    monkeypatch.setattr(episode_module, "InProcessTransport", recording)
+    transfer = TransferConfig(teacher_camera_px=128)
+    stay = dataclasses.replace(LocalizeConfig(), again_after_m=1000.0)
+    aligned = 0
+    cam = runner.config.camera
+    for obj in runner.scene.targets[:4]:
+        out = {}
+        for name, loc in (("frugal", stay), ("every", LOCALIZE_EVERY_VIEW)):
+            cfg = AgentConfig(method="proposed", max_steps=120, localize=loc)
+            out[name] = runner.run(obj.id, "start_goal", "proposed", 0, cfg, transfer=transfer)
+            sent = recorders[-1].localize
+            if name != "frugal":
+                continue
+            # At most 8 views of the first look-around and one per reached sub-goal.
+            assert len(sent) <= 8 + len(out[name].trace.subgoals_own)
+            for msg, _reply in sent:
+                image = msg.image  # type: ignore[attr-defined]
+                assert image[:4] == b"RIFF" and image[8:12] == b"WEBP"
+                assert decode_image(image).shape[:2] == (cam.height_px, cam.width_px)
+            answered = [k for k, (_m, r) in enumerate(sent) if r.hypotheses]  # type: ignore[attr-defined]
+            if answered:
+                assert answered[0] == len(sent) - 1  # nothing asked once aligned
+                aligned += 1
+            novel = out[name].student._novel_poses
+            assert len(novel) == out[name].trace.novel_answers
+            for k, (x, y, yaw) in enumerate(novel):
+                for px, py, pyaw in novel[:k]:
+                    turn = abs(math.remainder(yaw - pyaw, 2 * math.pi))
+                    assert math.hypot(x - px, y - py) > 0.5 or turn >= math.pi / 8
+        assert out["frugal"].bytes_up < out["every"].bytes_up
+    assert aligned >= 1  # the rule was exercised, not only novel answers
+
+
+def test_bad_localize_config_is_refused() -> None:
+    from connav.agent import LocalizeConfig
+    from connav.errors import ConnavError
+
+    for bad in (
+        {"views": 0},
+        {"views": True},
+        {"again_after_m": -1.0},
+        {"again_after_m": float("nan")},
+        {"skip_novel_m": -0.5},
+        {"subgoal_views": 0},
+    ):
+        with pytest.raises(ConnavError, match="LocalizeConfig"):
+            LocalizeConfig(**bad)  # type: ignore[arg-type]

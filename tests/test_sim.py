@@ -362,3 +362,22 @@ def test_rollout_in_the_house(house: World) -> None:
     again = rollout(sim_of(house), 1)
     for oa, ob in zip(obs, again):
         assert oa.rgb.tobytes() == ob.rgb.tobytes() and oa.pose == ob.pose
+
+
+def test_the_true_pose_of_a_scaled_lossy_view_is_found(tiny: World) -> None:
+    """The synthetic localiser's ground truth finds the view a student sent as a small WebP
+    or JPEG (compared at the query's size), and no pose for an image of nothing it rendered."""
+    from connav.transfer.images import ImageEncoding, decode_image
+
+    sim = sim_of(tiny)
+    start = SE2(2.05, 2.55, math.radians(90))
+    first = sim.reset(start)
+    sim.step("turn_left")
+    turned = sim.true_pose_world()
+    for enc in (ImageEncoding(75, None, "webp"), ImageEncoding(50, 64, "jpeg"), ImageEncoding()):
+        got = sim.true_pose_of_view(decode_image(enc.encode(first.rgb)))
+        assert got == start, enc
+    now = sim.observe().rgb
+    assert sim.true_pose_of_view(decode_image(ImageEncoding(75, 48, "webp").encode(now))) == turned
+    noise = np.random.default_rng(0).integers(0, 256, size=(64, 64, 3), dtype=np.uint8)
+    assert sim.true_pose_of_view(noise) is None

@@ -40,6 +40,7 @@ from connav.perception.cellhead import DEFAULT_HEAD, SHIPPED_HEADS, CellMatcher
 from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
 from connav.planning.local_planner import LocalPlanner
 from connav.planning.viewpoints import SearchConfig
+from connav.transfer.images import ImageEncoding
 from connav.transfer.transport import TeacherClient
 from connav.world.sim import IndoorSim, Observation
 
@@ -49,6 +50,50 @@ OBJECT_MAP_VIEWS = ("look_around", "every")
 # paper's student exactly as written (this module's Student), kept as the paper preset.
 STUDENTS = ("search", "paper")
 _PLANNER_OF = {"wo_merge": "info_gain", "frontier": "random_frontier", "proposed": "info_gain"}
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """When the default student (``student="search"``) asks where it stands on the teacher's
+    map, and what it sends (``docs/transfer.md`` has the measurements behind the defaults).
+    The paper's student keeps the paper's rule whatever these say: at the start and at every
+    reached sub-goal, each view of the look-around in turn until one is not ``novel``, each
+    sent as the camera's image at JPEG quality 90.
+
+    ``views`` / ``subgoal_views``: at most this many views of the first look-around (the
+    turn once around at the start) / of one at a sub-goal (its arrival view, then the turns
+    to the viewpoint's heading) are sent, in the order seen, until an answer is not
+    ``novel``.
+    ``skip_novel_m``: a view within this distance [m] and 22.5° of one already answered
+    ``novel`` is not sent (the teacher was not there; ``None``: every view is sent).
+    ``again_after_m``: once aligned, the student asks again only when it stands farther than
+    this [m] from where it was aligned (``None``: at every look-around, the paper's rule).
+    ``image``: how a view is sent (format, quality, size).
+    """
+
+    views: int = 8
+    subgoal_views: int = 1
+    skip_novel_m: float | None = 0.5
+    again_after_m: float | None = 5.0
+    image: ImageEncoding = field(default_factory=lambda: ImageEncoding(75, None, "webp"))
+
+    def __post_init__(self) -> None:
+        for name in ("views", "subgoal_views"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConnavError(f"LocalizeConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("skip_novel_m", "again_after_m"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise ConnavError(f"LocalizeConfig.{name} must be >= 0 [m] or None, got {v}")
+
+
+#: Every view, every look-around, the camera's image at quality 90: what the paper's student
+#: sends (and the default student sent before it was frugal), for comparisons (16: all the
+#: latest views a student keeps).
+LOCALIZE_EVERY_VIEW = LocalizeConfig(
+    views=16, subgoal_views=16, skip_novel_m=None, again_after_m=None, image=ImageEncoding()
+)
 
 
 @dataclass(frozen=True)
@@ -66,6 +111,7 @@ class AgentConfig:
     # view. Between look-arounds the robot observes depth only (obstacle map, detector).
     object_map_views: str = "look_around"
     search: SearchConfig = field(default_factory=SearchConfig)  # the "search" student only
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)  # the "search" student only
     # The shipped cell head (``connav.perception.cellhead.SHIPPED_HEADS``) of the student's
     # object map, of the target code it sends, and so of the teacher's answers.
     cell_head: str = DEFAULT_HEAD
@@ -238,17 +284,21 @@ class Student:
         self.teacher_map = self.teacher.object_map(self.target_code)
         self._note_errors()
 
-    def localize(self, views: list[tuple[np.ndarray, Observation]]) -> None:
+    def localize(
+        self, views: list[tuple[np.ndarray, Observation]], encoding: ImageEncoding | None = None
+    ) -> bool:
         """Ask where a view stands on the teacher's map, trying ``views`` (the look-around
         just made) in turn until an answer is not ``novel``; align the teacher's map under each
-        hypothesis of that answer. All answers ``novel`` keeps the previous alignment."""
+        hypothesis of that answer. All answers ``novel`` keeps the previous alignment. True
+        when this call aligned the map. Each view is sent in ``encoding`` (default: the
+        camera's image as a JPEG of quality 90)."""
         if self.teacher is None or self.teacher_map is None:
-            return
+            return False
         for rgb, view in views:
-            reply = self.teacher.localize(rgb)
+            reply = self.teacher.localize(rgb, encoding)
             self._note_errors()
             if reply is None:
-                return  # the teacher is gone or broken: do not keep asking now
+                return False  # the teacher is gone or broken: do not keep asking now
             self.trace.localizations += 1
             if reply.novel:
                 self.trace.novel_answers += 1
@@ -265,7 +315,8 @@ class Student:
             ]
             if self.first_top_aligned is None and self.teacher_aligned:
                 self.first_top_aligned = self.teacher_aligned[0]
-            return
+            return True
+        return False
 
     def _note_errors(self) -> None:
         if self.teacher is not None and self.teacher.errors:

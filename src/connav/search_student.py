@@ -88,6 +88,8 @@ class SearchStudent(Student):
         self._node_failures: dict[tuple[int, int], int] = {}
         self._chosen: dict[tuple[int, int, int], int] = {}
         self.blocked_moves: set[tuple[int, int, int, int]] = set()
+        self._aligned_at: np.ndarray | None = None  # own (x, y) [m] of the last alignment
+        self._novel_poses: list[tuple[float, float, float]] = []  # views answered "novel"
 
     # ------------------------------------------------------------------ sensing
     def observe(self, obs: Observation) -> None:
@@ -214,6 +216,42 @@ class SearchStudent(Student):
                 return False, "swept"
         return False, "reached"
 
+    def _localize_look(self, views: list[tuple[np.ndarray, Observation]], limit: int) -> None:
+        """Localisation after a look-around, by ``AgentConfig.localize``: not again once
+        aligned (until the robot stands ``again_after_m`` from where it was), at most
+        ``limit`` of the look-around's views in the order they were seen, none from where an
+        answer was ``novel`` already."""
+        cfg = self.config.localize
+        here = np.array(self.trace.poses_own[-1][:2])
+        far = cfg.again_after_m
+        if self._aligned_at is not None and far is not None:
+            if np.hypot(*(here - self._aligned_at)) < far:
+                return
+        views = views[:limit]
+        if cfg.skip_novel_m is None:
+            if self.localize(views, cfg.image):
+                self._aligned_at = here
+            return
+        for rgb, view in views:
+            if self._near_novel(view.pose, cfg.skip_novel_m):
+                continue
+            novel_before = self.trace.novel_answers
+            if self.localize([(rgb, view)], cfg.image):
+                self._aligned_at = here
+                return
+            if self.trace.novel_answers == novel_before:
+                return  # no answer at all (the teacher is gone or refused): stop asking now
+            self._novel_poses.append(view.pose.as_tuple())
+
+    def _near_novel(self, pose: SE2, radius_m: float) -> bool:
+        """Whether a view answered ``novel`` stood within ``radius_m`` and 22.5° of ``pose``."""
+        if not self._novel_poses:
+            return False
+        p = np.asarray(self._novel_poses)
+        near = np.hypot(p[:, 0] - pose.x_m, p[:, 1] - pose.y_m) <= radius_m
+        turned = np.abs(np.asarray(wrap_angle(p[:, 2] - pose.yaw_rad))) < math.pi / 8
+        return bool(np.any(near & turned))
+
     def _give_up_cells(self, cells: np.ndarray, reason: str) -> None:
         if len(cells):
             self.excluded.reshape(-1)[cells] = True
@@ -228,7 +266,7 @@ class SearchStudent(Student):
         self.ask_teacher_map()
         if self.config.initial_spin and self._spin(target_id):
             return self.trace
-        self.localize(self._views)
+        self._localize_look(self._views, self.config.localize.views)
         cfg = self.config.search
         step = self.world.robot.step_m
         while True:
@@ -269,7 +307,7 @@ class SearchStudent(Student):
                     return self.trace
             made = min(self.rgb_views - views_before, len(self._views))
             if made > 0:
-                self.localize(self._views[-made:])
+                self._localize_look(self._views[-made:], self.config.localize.subgoal_views)
             left = vp.claimed[~self.coverage.swept.reshape(-1)[vp.claimed]]
             if len(left):
                 self._cell_failures[left] += 1

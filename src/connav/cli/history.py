@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 import typer
 
 from connav.cli.common import _fail, _load_world, app
 from connav.errors import ConnavError
+
+if TYPE_CHECKING:
+    from connav.transfer.images import ImageEncoding
 
 history_app = typer.Typer(no_args_is_help=True, help="Record and check teacher histories.")
 
@@ -101,9 +104,16 @@ def localizer_eval(
         str, typer.Option(help="paper | fast (the classifier's training).")
     ] = "fast",
     min_inliers: Annotated[int, typer.Option(help="ORB/RANSAC inliers to accept a place.")] = 0,
+    query_encoding: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="PX:QUALITY[:FORMAT] of the query images (FORMAT jpeg (default) or webp; "
+            "repeat: one JSON line each, one training); without it, the rendered views."
+        ),
+    ] = None,
 ) -> None:
     """Accuracy, rejection rate and effective P^E of the learned localiser on a house."""
-    from connav.eval.localizer_eval import evaluate_localizer
+    from connav.eval.localizer_eval import evaluate_query_encodings
     from connav.perception.placenet import PLACENET_SETTINGS, OrbConfig
     from connav.world.scene import Scene
 
@@ -112,8 +122,37 @@ def localizer_eval(
             raise ConnavError(
                 f"unknown --setting {setting!r} (known: {', '.join(PLACENET_SETTINGS)})"
             )
+        encodings: tuple[ImageEncoding | None, ...] = tuple(
+            _encoding(e) for e in query_encoding or []
+        ) or (None,)
         orb = OrbConfig(min_inliers=min_inliers) if min_inliers > 0 else None
-        res = evaluate_localizer(Scene.load(scene), seed, PLACENET_SETTINGS[setting], orb)
+        results = evaluate_query_encodings(
+            Scene.load(scene), encodings, seed, PLACENET_SETTINGS[setting], orb
+        )
     except (ConnavError, OSError) as exc:
         _fail(exc)
-    typer.echo(json.dumps(res.as_dict()))
+    for enc, (size, res) in zip(encodings, results):
+        extra = {}
+        if enc is not None:
+            extra = {"query_px": enc.side_px, "quality": enc.quality, "format": enc.fmt}
+            extra["query_bytes"] = size
+        typer.echo(json.dumps({**extra, **res.as_dict()}))
+
+
+def _encoding(text: str) -> ImageEncoding:
+    """``PX:QUALITY[:FORMAT]`` → its encoding, refused with the option's name."""
+    from connav.transfer.images import ImageEncoding, ImageError
+
+    parts = text.split(":")
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError
+        px, quality = int(parts[0]), int(parts[1])
+    except ValueError:
+        raise ConnavError(
+            f"--query-encoding must be PX:QUALITY[:FORMAT] (e.g. 128:75:webp), got {text!r}"
+        ) from None
+    try:
+        return ImageEncoding(quality, px, parts[2] if len(parts) == 3 else "jpeg")
+    except ImageError as exc:
+        raise ConnavError(f"--query-encoding {text!r}: {exc}") from None

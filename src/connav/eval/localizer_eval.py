@@ -29,6 +29,7 @@ from connav.data.history import record_history
 from connav.data.tour import teacher_tour
 from connav.geometry import SE2
 from connav.perception.placenet import OrbConfig, PlaceNetConfig
+from connav.transfer.images import ImageEncoding, decode_image
 from connav.transfer.localizers import LearnedLocalizer
 from connav.world.scene import Scene
 from connav.world.sim import IndoorSim
@@ -75,6 +76,38 @@ def evaluate_localizer(
     jitter_m: float = 0.3,
     jitter_deg: float = 15.0,
 ) -> LocalizerEval:
+    """The figures of the module docstring, the queries as rendered (no wire codec)."""
+    return evaluate_query_encodings(
+        scene,
+        (None,),
+        seed,
+        config,
+        orb,
+        teacher_px,
+        student_px,
+        world,
+        max_queries,
+        jitter_m,
+        jitter_deg,
+    )[0][1]
+
+
+def evaluate_query_encodings(
+    scene: Scene,
+    encodings: tuple[ImageEncoding | None, ...],
+    seed: int = 0,
+    config: PlaceNetConfig | None = None,
+    orb: OrbConfig | None = None,
+    teacher_px: int = 224,
+    student_px: int = 128,
+    world: WorldConfig | None = None,
+    max_queries: int = 300,
+    jitter_m: float = 0.3,
+    jitter_deg: float = 15.0,
+) -> list[tuple[int, LocalizerEval]]:
+    """One localiser trained once, scored with the query images sent in each encoding (as
+    the proxy decodes them; ``None``: the rendered arrays): per encoding the median query
+    size [bytes] (0 for ``None``) and the figures."""
     cfg = world or WorldConfig()
     sim = IndoorSim(scene, cfg)
     tour = teacher_tour(sim.nav, seed)
@@ -115,8 +148,38 @@ def evaluate_localizer(
     rev_poses = near[ok][:max_queries]
     rev_true = near_true[ok][:max_queries]
     rev, nov = rev_poses, nov_poses
-    later_rgb = record_history(sim.renderer, np.concatenate([rev, nov]), s_cam).rgb
-    rev_rgb, nov_rgb = later_rgb[: len(rev)], later_rgb[len(rev) :]
+    rendered = record_history(sim.renderer, np.concatenate([rev, nov]), s_cam).rgb
+    out = []
+    for enc in encodings:
+        size, later_rgb = 0, rendered
+        if enc is not None:
+            blobs = [enc.encode(im) for im in rendered]
+            size = int(np.median([len(b) for b in blobs]))
+            later_rgb = np.stack([decode_image(b) for b in blobs])
+        rev_rgb, nov_rgb = later_rgb[: len(rev)], later_rgb[len(rev) :]
+        res = _score(loc, rev_rgb, rev_true, nov_rgb)
+        out.append(
+            (
+                size,
+                dataclasses.replace(
+                    res,
+                    teacher_views=int((~test).sum()),
+                    classes=len(places),
+                    held_out=int(known.sum()),
+                    held_out_top1=float(top1_ok.mean()),
+                    held_out_top5=float(top5_ok.mean()),
+                    train_s=train_s,
+                ),
+            )
+        )
+    return out
+
+
+def _score(
+    loc: LearnedLocalizer, rev_rgb: np.ndarray, rev_true: np.ndarray, nov_rgb: np.ndarray
+) -> LocalizerEval:
+    """The revisit and novel figures of one set of query images (the rest left 0)."""
+    rev, nov = rev_rgb, nov_rgb
     rev_top = np.argmax(loc.classifier.probabilities(rev_rgb), axis=1) if len(rev) else []
     rev_ok = np.asarray(rev_top) == rev_true
     assert loc.verifier is not None
@@ -127,11 +190,11 @@ def evaluate_localizer(
     rev_acc, nov_acc = rev_in >= need, nov_in >= need
     acc_top1 = float(rev_ok[rev_acc].mean()) if rev_acc.any() else float("nan")
     return LocalizerEval(
-        teacher_views=int((~test).sum()),
-        classes=len(places),
-        held_out=int(known.sum()),
-        held_out_top1=float(top1_ok.mean()),
-        held_out_top5=float(top5_ok.mean()),
+        teacher_views=0,
+        classes=0,
+        held_out=0,
+        held_out_top1=0.0,
+        held_out_top5=0.0,
         revisits=len(rev),
         revisit_top1=float(rev_ok.mean()) if len(rev) else float("nan"),
         revisit_accepted=float(rev_acc.mean()) if len(rev) else float("nan"),
@@ -139,7 +202,7 @@ def evaluate_localizer(
         effective_p_e=1.0 - acc_top1,
         novel=len(nov),
         novel_rejected=float(1.0 - nov_acc.mean()) if len(nov) else float("nan"),
-        train_s=train_s,
+        train_s=0.0,
         revisit_inliers=rev_in,
         revisit_correct=rev_ok,
         novel_inliers=nov_in,

@@ -5,9 +5,9 @@ Every message is a CBOR map with ``"v"`` (format version, :data:`VERSION`), ``"k
 
 =====================  ==================================================================
 ``object_map_query``   ``code``: the target's cell-head code as float16 bytes (``dim`` of
-                       them), or ``png``: the target image (PNG/JPEG bytes)
+                       them), or ``png``: the target image (PNG/JPEG/WebP bytes)
 ``object_map``         ``map``: the sparse map of ``connav.mapping.codec``
-``localize_query``     ``png``: the student's current view (PNG/JPEG bytes)
+``localize_query``     ``png``: the student's current view (PNG/JPEG/WebP bytes)
 ``localize``           ``hyps``: up to 5 ``[x_m, y_m, yaw_rad, score]`` (the view's pose in
                        the teacher frame), empty when ``novel`` is true
 ``error``              ``error``: what was wrong with the request

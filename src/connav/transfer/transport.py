@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from connav.mapping.codec import SparseMap
-from connav.transfer.images import encode_image
+from connav.transfer.images import ImageEncoding
 from connav.transfer.messages import (
     LocalizeQuery,
     LocalizeReply,
@@ -83,8 +83,13 @@ class TeacherClient:
             self.errors.append(f"object-map query refused: {getattr(out, 'error', out)}")
         return None
 
-    def localize(self, view_rgb: np.ndarray) -> LocalizeReply | None:
-        out = self._ask(LocalizeQuery(self._rid(), encode_image(view_rgb)))
+    def localize(
+        self, view_rgb: np.ndarray, encoding: ImageEncoding | None = None
+    ) -> LocalizeReply | None:
+        """Where the view stands on the teacher's map; the view is sent in ``encoding``
+        (default: the camera's image, JPEG quality 90)."""
+        data = (encoding or ImageEncoding()).encode(view_rgb)
+        out = self._ask(LocalizeQuery(self._rid(), data))
         if isinstance(out, LocalizeReply):
             return out
         if out is not None:

@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from PIL import Image
 
 from connav.config import WorldConfig
 from connav.errors import ConnavError
@@ -180,16 +181,28 @@ class IndoorSim(Simulator):
     def true_pose_of_view(self, rgb: np.ndarray) -> SE2 | None:
         """Ground truth for evaluation devices (the synthetic localiser): the true world pose
         of the recent rendered view that ``rgb`` is (closest by mean absolute difference, so a
-        JPEG round trip still finds it); None if no recent view is close."""
+        JPEG round trip still finds it; a smaller image is compared with each view scaled to
+        its size, area-averaged as the wire's codec scales); None if no recent view is close."""
         if not self.recent_views:
             return None
         q = np.asarray(rgb, dtype=np.int16)
-        cands = [(v, p) for v, p in self.recent_views if v.shape == q.shape]
+        if q.ndim != 3:
+            return None
+        size = (q.shape[1], q.shape[0])
+        cands = [(_scaled(v, size), p) for v, p in self.recent_views]
+        cands = [(v, p) for v, p in cands if v.shape == q.shape]
         if not cands:
             return None
         diff = [float(np.abs(v.astype(np.int16) - q).mean()) for v, _ in cands]
         k = int(np.argmin(diff))
         return cands[k][1] if diff[k] <= 8.0 else None
+
+
+def _scaled(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``rgb`` scaled to ``size`` (width, height) by area averaging; as it is if already so."""
+    if (rgb.shape[1], rgb.shape[0]) == size:
+        return rgb
+    return np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BOX))
 
 
 def detector_fan(config: WorldConfig, step_deg: float = 1.0) -> np.ndarray:
