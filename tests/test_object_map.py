@@ -537,3 +537,30 @@ def test_block_medians_are_each_blocks_median_of_its_finite_ranges(
                 if len(finite):
                     expect[i, j] = np.median(finite)
         assert np.array_equal(_block_medians(img, h, w), expect)
+
+
+@fast
+@given(st.integers(0, 10_000), st.sampled_from(["bearing", "paper"]), st.floats(-2.0, 6.0))
+def test_peaks_are_the_cells_that_can_reach_even_odds(
+    seed: int, estimator: str, shift: float
+) -> None:
+    """``peaks`` holds every covered cell of log-odds >= 0 with the dense map's value there,
+    and every covered cell it leaves out is below 0 (``shift`` moves the similarities across
+    the evidence threshold, from no positive column to many)."""
+    rng = np.random.default_rng(seed)
+    cfg = ObjectMapConfig(estimator=estimator)
+    om = ObjectMap(GRID, CAM, cfg)
+    geoms, sims = [], []
+    for _ in range(6):
+        pose = SE2(*rng.uniform(-2, 2, size=2), rng.uniform(-math.pi, math.pi))
+        depth = rng.uniform(0.5, 4.0, size=(H, W)).astype(np.float32)
+        geoms.append(om.view_geometry(depth, pose, (2, 4)))
+        sims.append((rng.normal(0, 3, size=(2, 4)) + cfg.logit_offset + shift).astype(np.float32))
+    stacked = StackedViews(GRID, cfg, geoms)
+    lo, covered = stacked.logodds(np.stack(sims))
+    cells, peak_lo = stacked.peaks(np.stack(sims))
+    assert np.all(np.diff(cells) > 0)
+    np.testing.assert_allclose(peak_lo, lo.ravel()[cells], atol=1e-5)
+    left = np.setdiff1d(np.flatnonzero(covered.ravel()), cells)
+    assert np.all(lo.ravel()[left] < 0)
+    assert set(np.flatnonzero(covered.ravel() & (lo.ravel() >= 0))) <= set(cells.tolist())

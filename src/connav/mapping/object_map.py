@@ -382,6 +382,7 @@ class StackedViews:
         self._run_start = np.empty((groups, h), dtype=np.int64)
         self._run_len = np.empty((groups, h), dtype=np.int64)
         flat_range = self.block_range.transpose(0, 2, 1).reshape(groups, h)
+        in_run = np.zeros(len(cells), dtype=np.uint32)  # bit r: in its column's run of row r
         for r in range(h):
             # The same test as ObjectMap.add_view's, entry by entry: contiguous in distance.
             target_range = np.minimum(flat_range[column, r], config.radius_m)
@@ -389,6 +390,18 @@ class StackedViews:
             before = ~at_target & (dist < target_range)
             self._run_start[:, r] = first + np.bincount(column[before], minlength=groups)
             self._run_len[:, r] = np.bincount(column[at_target], minlength=groups)
+            if h <= _MAX_MASK_ROWS:
+                in_run |= at_target.astype(np.uint32) << np.uint32(r)
+        # The same entries by cell (CSR): what :meth:`peaks` sums for a few cells only.
+        self._by_cell: tuple[np.ndarray, ...] | None = None
+        if h <= _MAX_MASK_ROWS:
+            by_cell = np.argsort(cells, kind="stable")
+            self._by_cell = (
+                np.searchsorted(cells[by_cell], np.arange(size + 1)),  # each cell's first entry
+                column[by_cell].astype(np.int64),
+                in_run[by_cell],
+                self._free_back[by_cell],
+            )
 
     def __len__(self) -> int:
         return len(self.block_range)
@@ -406,16 +419,56 @@ class StackedViews:
             return lo.reshape(self.grid.shape).astype(np.float32), self._covered.reshape(
                 self.grid.shape
             )
-        best_row, best = _argmax_rows(s)
-        g = self._g(best).ravel()
-        run = np.arange(len(g)) * s.shape[1] + best_row.ravel()
-        start, length = self._run_start.ravel()[run], self._run_len.ravel()[run]
-        # One index array over all the runs: each run's start, then +1 along it.
-        offset = np.cumsum(length) - length
-        index = np.repeat(start - offset, length) + np.arange(int(length.sum()))
+        best_row, g = self._column_evidence(s)
+        run = np.arange(len(g)) * s.shape[1] + best_row
+        length = self._run_len.ravel()[run]
+        index = _concat_runs(self._run_start.ravel()[run], length)
         cells = self._cells[index]
         weights = np.repeat(g, length) + self._free_back[index]
         lo = self._free_lo + np.bincount(cells, weights=weights, minlength=len(self._free_lo))
         covered = self._covered.copy()
         covered[cells] = True
         return lo.reshape(self.grid.shape).astype(np.float32), covered.reshape(self.grid.shape)
+
+    def peaks(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(cells, logodds)``: the covered cells that can reach even odds (log-odds ≥ 0,
+        linear indices, sorted) and their log-odds, the same as :meth:`logodds` gives there to
+        float rounding; every other cell's log-odds is below 0. Only a column with evidence
+        ≥ 0 can lift a cell there (the rest of a cell's terms are negative), so only the
+        cells of those columns' runs are summed, entry by entry (the proxy's path)."""
+        s = np.asarray(sims, dtype=np.float32)
+        if self.config.estimator == "paper" or self._by_cell is None:
+            lo, covered = self.logodds(s)
+            near = np.flatnonzero(covered.ravel() & (lo.ravel() > -1e-3))
+            return near, lo.ravel()[near]
+        if s.ndim != 3 or s.shape[0] != len(self) or s.shape[1:] != self.block_range.shape[1:]:
+            raise ValueError(f"similarities {s.shape} do not match the stacked views")
+        best_row, g = self._column_evidence(s)
+        lifting = np.flatnonzero(g >= 0)
+        run = lifting * s.shape[1] + best_row[lifting]
+        index = _concat_runs(self._run_start.ravel()[run], self._run_len.ravel()[run])
+        cand = np.unique(self._cells[index])
+        first, column, in_run, free_back = self._by_cell
+        count = first[cand + 1] - first[cand]
+        entry = _concat_runs(first[cand], count)
+        col = column[entry]
+        taken = ((in_run[entry] >> best_row[col].astype(np.uint32)) & 1).astype(bool)
+        terms = np.where(taken, g[col] + free_back[entry], 0.0)
+        owner = np.repeat(np.arange(len(cand)), count)
+        lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
+        return cand, lo.astype(np.float32)
+
+    def _column_evidence(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per (view, column), flat: the feature row of its best similarity and its evidence."""
+        best_row, best = _argmax_rows(s)
+        return best_row.ravel(), self._g(best).ravel()
+
+
+#: Feature rows a per-entry bit mask can hold (taller feature maps sum every cell).
+_MAX_MASK_ROWS = 32
+
+
+def _concat_runs(start: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """The indices ``start[k] … start[k] + length[k] − 1`` of every run, concatenated."""
+    offset = np.cumsum(length) - length
+    return np.repeat(start - offset, length) + np.arange(int(length.sum()))

@@ -73,7 +73,8 @@ class MapAnswers:
     targets: the view codes as one ``(views × cells, D)`` matrix and the views' stacked
     geometry (:class:`~connav.mapping.object_map.StackedViews`). A query is one
     matrix-vector product (the head's scores of every view cell), a clip (the evidence), a
-    gather-and-add over the cells the evidence goes to, and the top ``top_k`` cells."""
+    gather-and-add over the cells that can reach even odds (``StackedViews.peaks``), and
+    the top ``top_k`` cells."""
 
     def __init__(
         self, matcher: CellMatcher, codes: np.ndarray, views: StackedViews, top_k: int
@@ -89,13 +90,13 @@ class MapAnswers:
     def query(self, unit_code: np.ndarray) -> SparseMap:
         """The sparse map of a unit target code (checked by the caller)."""
         sims = self.matcher.scores(unit_code, self._matrix).reshape(self._shape)
-        lo, covered = self.views.logodds(sims)
-        # Only covered cells near or above even odds can reach the reply's threshold (0.5):
-        # the sigmoid is taken there alone, every other cell is 0 (below it either way).
-        near = covered & (lo > -1e-3)
-        prob = np.zeros(lo.shape, dtype=np.float32)
-        prob[near] = expit(lo[near])
-        return sparsify(prob, self.views.grid, self.top_k, 0.5)
+        # Only cells that can reach even odds can pass the reply's threshold (p >= 0.5): the
+        # map is summed there alone, every other cell is 0 (below it either way).
+        cells, lo = self.views.peaks(sims)
+        grid = self.views.grid
+        prob = np.zeros(grid.rows * grid.cols, dtype=np.float32)
+        prob[cells] = expit(lo)
+        return sparsify(prob.reshape(grid.shape), grid, self.top_k, 0.5)
 
 
 class StudentProxy:
