@@ -16,7 +16,8 @@ Spec (``AgentConfig(student="search")``, the default; the paper's student is
   variant) picks a viewpoint — a lattice node and a heading — and its lattice route; the robot
   drives it, re-checking each move on the latest map, and turns to the heading there (the views
   of the arrival and of those turns go to the object map and, for ``proposed``, to the
-  localiser). Control returns to the planner when the viewpoint is reached, when a move is
+  localiser while ``AgentConfig.localize`` says it needs one: not once aligned, not from
+  where the teacher was not). Control returns to the planner when the viewpoint is reached, when a move is
   blocked or refused, or when the route has already swept what the viewpoint would.
 * **Getting there**: a route is a path of the robot's own moves on its current map, so what
   is chosen can be driven; a viewpoint that cannot be reached ``max_failures`` times is given up
