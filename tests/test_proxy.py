@@ -213,3 +213,14 @@ def test_view_geometry_is_cached_next_to_the_history(setup, monkeypatch) -> None
     a, b = first.object_map(code), again.object_map(code)
     assert np.array_equal(a.indices, b.indices)
     np.testing.assert_allclose(a.values, b.values, atol=1e-3)  # codes are float16 on disk
+
+
+def test_a_damaged_geometry_cache_is_made_again(setup) -> None:  # type: ignore[no-untyped-def]
+    runner, target, folder = setup
+    first = StudentProxy(load_history(folder), runner.matcher)
+    (cache,) = (folder / ".connav").glob("views-*.npz")
+    cache.write_bytes(cache.read_bytes()[:100])  # truncated
+    again = StudentProxy(load_history(folder), runner.matcher)
+    code = runner.target_code(target)
+    assert np.array_equal(first.object_map(code).indices, again.object_map(code).indices)
+    assert len(cache.read_bytes()) > 100  # written whole again

@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import io
 import math
+import zipfile
 from pathlib import Path
 from typing import Protocol
 
@@ -149,7 +150,10 @@ class StudentProxy:
             key.update(repr((self.history.camera, self.grid, self.map_config, h, w)).encode())
             path = self.history.folder / ".connav" / f"views-{key.hexdigest()[:16]}.npz"
             if path.is_file():
-                return _read_geometries(path)
+                try:
+                    return _read_geometries(path)
+                except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+                    pass  # a damaged cache is made again (and replaced, all or nothing)
         om = ObjectMap(self.grid, self.history.camera, self.map_config)
         depth = self.history.depth_m
         assert depth is not None  # checked in __init__
@@ -187,7 +191,6 @@ class StudentProxy:
         norm = float(np.linalg.norm(code))
         if not math.isfinite(norm) or norm < 1e-6:
             raise MessageError("target code must be a non-zero finite vector")
-        # One matrix-vector product over every view cell (BLAS), then back to (N, h, w).
         return self.answers.query(code / norm)
 
     def localize(self, image: np.ndarray) -> LocalizeResult:
