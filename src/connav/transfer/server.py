@@ -353,8 +353,9 @@ class ProxyServer:
         peer, size, t_read = job.peer, job.size, job.t_read
         if outcome not in ("ok", "error"):
             reply = encode(ErrorReply(rid, error or outcome))
-        sock.send_multipart([peer, reply])  # a ROUTER never blocks: a gone peer's is dropped
+        # Counted before it is sent: a student holding its reply finds it in the stats.
         self.stats.count(outcome)
+        sock.send_multipart([peer, reply])  # a ROUTER never blocks: a gone peer's is dropped
         line: dict[str, Any] = {
             "peer": peer.hex(),
             "kind": kind,
