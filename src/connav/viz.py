@@ -39,16 +39,32 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> None:
     atomic_write_many({p: figure_png(fig, dpi)})
 
 
+def birdseye_image(scene: Scene, nav: NavGrid, renderer: Renderer) -> np.ndarray:
+    """The ``(rows, cols, 3)`` uint8 top-down render of ``nav.grid`` (row 0 = lowest y), the
+    floor the robot cannot reach dimmed."""
+    wall_h = float(scene.metadata.get("wall_height_m", 2.5))
+    image = topdown(renderer, nav.grid, wall_h - 0.05).astype(np.float32)
+    image[~nav.traversable] *= 0.55  # dim what the robot cannot reach
+    return image.astype(np.uint8)
+
+
+def figure_array(fig: Figure, dpi: int = 100) -> np.ndarray:
+    """``fig`` drawn by Agg at its own size (no tight crop, so equal figures give equal shapes)
+    as an ``(H, W, 3)`` uint8 array; the figure is closed."""
+    fig.set_dpi(dpi)
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())  # type: ignore[attr-defined]
+    plt.close(fig)
+    return np.ascontiguousarray(rgba[..., :3])
+
+
 def birdseye_figure(scene: Scene, nav: NavGrid, renderer: Renderer) -> Figure:
     """Top-down render with rooms named, untraversable floor shaded, targets numbered."""
     grid: GridSpec = nav.grid
-    wall_h = float(scene.metadata.get("wall_height_m", 2.5))
-    image = topdown(renderer, grid, wall_h - 0.05).astype(np.float32)
-    blocked = ~nav.traversable
-    image[blocked] *= 0.55  # dim what the robot cannot reach
+    image = birdseye_image(scene, nav, renderer)
     x0, x1, y0, y1 = grid.extent_m
     fig, ax = plt.subplots(figsize=(max(6.0, (x1 - x0) / 2.0), max(4.0, (y1 - y0) / 2.0)))
-    ax.imshow(image.astype(np.uint8), origin="lower", extent=grid.extent_m, interpolation="nearest")
+    ax.imshow(image, origin="lower", extent=grid.extent_m, interpolation="nearest")
     for room in scene.rooms:
         ax.text(
             (room.x_min + room.x_max) / 2,
@@ -75,6 +91,49 @@ def birdseye_figure(scene: Scene, nav: NavGrid, renderer: Renderer) -> Figure:
     ax.set_ylabel("y [m]")
     ax.set_title(f"{len(scene.targets)} targets, {len(scene.rooms)} rooms")
     return fig
+
+
+def episode_birdseye_array(
+    grid: GridSpec,
+    background: np.ndarray,
+    goal_cells: np.ndarray,
+    path_xy: np.ndarray,
+    pose_xy_yaw: tuple[float, float, float],
+    target_xy: np.ndarray,
+    title: str,
+    width_in: float = 6.4,
+    dpi: int = 100,
+) -> np.ndarray:
+    """One frame of an episode seen from above (world frame, ground truth, for the reader):
+    ``background`` (:func:`birdseye_image`), the cells from which the target is detectable
+    (green), the path so far (orange), the robot and its heading (blue) and the target (gold
+    star). The frame's size depends on the grid only, so every frame of a scene has the same
+    shape (a video's frames must)."""
+    x0, x1, y0, y1 = grid.extent_m
+    aspect = (y1 - y0) / max(x1 - x0, 1e-9)
+    fig, ax = plt.subplots(figsize=(width_in, max(2.0, width_in * aspect) + 0.6))
+    ax.imshow(background, origin="lower", extent=grid.extent_m, interpolation="nearest")
+    if len(goal_cells):
+        mask = np.zeros((*grid.shape, 4), dtype=np.float32)
+        mask[goal_cells[:, 0], goal_cells[:, 1]] = (0.1, 0.8, 0.2, 0.45)
+        ax.imshow(mask, origin="lower", extent=grid.extent_m, interpolation="nearest")
+    path = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+    if len(path):
+        ax.plot(path[:, 0], path[:, 1], "-", color="tab:orange", lw=1.2)
+    x, y, yaw = pose_xy_yaw
+    arrow_m = 0.5
+    ax.plot(x, y, "o", color="tab:blue", ms=5)
+    ax.plot(
+        [x, x + arrow_m * math.cos(yaw)], [y, y + arrow_m * math.sin(yaw)], "-", color="tab:blue"
+    )
+    ax.plot(target_xy[0], target_xy[1], "*", ms=12, color="gold", mec="k")
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title, fontsize=9)
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.1, top=0.92)
+    return figure_array(fig, dpi)
 
 
 def gallery_figure(ids: list[int], images: np.ndarray, columns: int = 12) -> Figure:
