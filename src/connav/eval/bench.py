@@ -123,9 +123,48 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
             _result(f"embed one view {px}x{px} (efficientnet_lite0, batch 32)", per_view)
         )
     results.extend(_navigation_benchmarks(scene, quick))
+    results.append(gym_benchmark(scene, 3 if quick else 5))
     results.extend(_proxy_benchmarks(scene, quick))
     results.extend(_sweep_benchmarks(scene, quick))
     return results
+
+
+GYM_STEPS = 100
+
+
+def gym_benchmark(scene: object, repeats: int, steps: int = GYM_STEPS) -> BenchResult:
+    """``connav/ImageNav-v0`` on ``scene``: ``steps`` random actions (a seeded Generator), the
+    steps alone timed (each step renders RGB-D and runs the detector); the resets, and one
+    after an episode that ends early, are off the clock. One untimed run first."""
+    from connav.envs.image_nav import ACTION_NAMES, ImageNavEnv
+    from connav.world.scene import Scene
+
+    assert isinstance(scene, Scene)
+    env = ImageNavEnv(scene=scene)
+    rng = np.random.default_rng(0)
+    n_actions = len(ACTION_NAMES)
+    times: list[float] = []
+    ends = 0
+    try:
+        for k in range(repeats + 1):
+            env.reset(seed=k)
+            total_s = 0.0
+            for a in rng.integers(n_actions, size=steps):
+                t0 = time.perf_counter()
+                _, _, terminated, truncated, _ = env.step(int(a))
+                total_s += time.perf_counter() - t0
+                if terminated or truncated:
+                    ends += k > 0
+                    env.reset()
+            if k > 0:
+                times.append(total_s * 1000.0)
+    finally:
+        env.close()
+    return _result(
+        f"gymnasium env: {steps} random-action steps",
+        times,
+        f"connav/ImageNav-v0, resets off the clock; {ends} episode(s) ended early",
+    )
 
 
 def _sweep_benchmarks(scene: object, quick: bool) -> list[BenchResult]:
