@@ -103,3 +103,23 @@ def test_broken_files(tmp_path: Path) -> None:
     (out2 / "history.csv").write_text("t,x,y\n0,0,0\n")
     with pytest.raises(HistoryError, match="missing column"):
         load_history(out2)
+
+
+def test_times_and_actions_can_be_given(tmp_path: Path) -> None:
+    poses = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.0, 0.0]])
+    rgb = np.zeros((3, 12, 16, 3), np.uint8)
+    out = write_history(
+        tmp_path / "h", poses, rgb, None, CAM, times_s=np.array([0.0, 0.034, 0.067]),
+        actions=["", "move_forward", ""],
+    )  # fmt: skip
+    h = load_history(out)
+    np.testing.assert_allclose(h.times_s, [0.0, 0.034, 0.067])
+    assert h.actions == ["", "move_forward", ""]
+    for times, actions, message in (
+        (np.array([0.0, 0.0004, 1.0]), None, "increase by >= 1 ms"),
+        (np.array([0.0, 1.0]), None, "3 times"),
+        (None, ["", "fly", ""], "actions"),
+    ):
+        with pytest.raises(HistoryError, match=message):
+            write_history(tmp_path / "x", poses, rgb, None, CAM, times_s=times, actions=actions)
+        assert not (tmp_path / "x").exists()

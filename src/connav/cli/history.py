@@ -1,5 +1,5 @@
-"""The ``connav history`` commands (record and check teacher histories, train their
-localiser) and ``connav localizer-eval``."""
+"""The ``connav history`` commands (record, import from a ROS bag and check teacher
+histories, train their localiser) and ``connav localizer-eval``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,9 @@ from connav.errors import ConnavError
 if TYPE_CHECKING:
     from connav.transfer.images import ImageEncoding
 
-history_app = typer.Typer(no_args_is_help=True, help="Record and check teacher histories.")
+history_app = typer.Typer(
+    no_args_is_help=True, help="Record, import (ROS bags) and check teacher histories."
+)
 
 
 @history_app.command("record")
@@ -79,6 +81,65 @@ def history_check(folder: Annotated[Path, typer.Argument(help="History folder.")
             }
         )
     )
+
+
+@history_app.command("import-bag")
+def history_import_bag(
+    bag: Annotated[
+        Path, typer.Argument(help="ROS 1 .bag file, or ROS 2 bag folder (metadata.yaml).")
+    ],
+    out: Annotated[Path, typer.Option(help="New history folder to write.")],
+    rgb_topic: Annotated[
+        str, typer.Option(help="Colour: sensor_msgs/Image (rgb8, bgr8) or CompressedImage.")
+    ] = "/camera/color/image_raw",
+    depth_topic: Annotated[
+        str,
+        typer.Option(help="Depth aligned to colour: sensor_msgs/Image, 16UC1 [mm] or 32FC1 [m]."),
+    ] = "/camera/aligned_depth_to_color/image_raw",
+    camera_info_topic: Annotated[
+        str, typer.Option(help="sensor_msgs/CameraInfo of the colour camera (fx → hfov).")
+    ] = "/camera/color/camera_info",
+    odom_topic: Annotated[str, typer.Option(help="Poses: nav_msgs/Odometry.")] = "/odom",
+    tf: Annotated[
+        bool, typer.Option("--tf", help="Poses from /tf and /tf_static instead of --odom-topic.")
+    ] = False,
+    odom_frame: Annotated[str, typer.Option(help="--tf: the chain's top frame.")] = "odom",
+    base_frame: Annotated[str, typer.Option(help="--tf: the robot's frame.")] = "base_link",
+    max_dt_s: Annotated[
+        float, typer.Option(help="Pair a colour image with depth and pose this close [s].")
+    ] = 0.05,
+    camera_height_m: Annotated[
+        float, typer.Option(help="The camera's height above the base frame [m].")
+    ] = 0.75,
+    camera_pitch_deg: Annotated[
+        float, typer.Option(help="The camera's pitch [deg] (negative looks down).")
+    ] = -10.0,
+    hfov_deg: Annotated[
+        float | None,
+        typer.Option(help="Horizontal FOV [deg] instead of reading --camera-info-topic."),
+    ] = None,
+) -> None:
+    """Turn a robot's ROS bag into a history folder (views, depth, poses in its own frame)."""
+    from connav.data.bags import BagImportConfig, import_bag
+
+    try:
+        cfg = BagImportConfig(
+            rgb_topic=rgb_topic,
+            depth_topic=depth_topic,
+            camera_info_topic=camera_info_topic,
+            odom_topic=odom_topic,
+            use_tf=tf,
+            odom_frame=odom_frame,
+            base_frame=base_frame,
+            max_dt_s=max_dt_s,
+            camera_height_m=camera_height_m,
+            camera_pitch_deg=camera_pitch_deg,
+            hfov_deg=hfov_deg,
+        )
+        result = import_bag(bag, out, cfg)
+    except (ConnavError, OSError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps(result.summary()))
 
 
 @history_app.command("localizer")

@@ -23,6 +23,7 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -253,12 +254,22 @@ def write_history(
     depth_m: np.ndarray | None,
     camera: CameraConfig,
     step_s: float = 1.0,
+    times_s: np.ndarray | None = None,
+    actions: Sequence[str] | None = None,
 ) -> Path:
     """Write a history folder: all of it or nothing (built in a temporary sibling, then
-    renamed). ``out`` must not exist yet."""
+    renamed). ``out`` must not exist yet. Times are ``times_s`` (increasing by at least the
+    table's millisecond) or one every ``step_s``; actions are ``actions`` or
+    :func:`action_between` consecutive poses."""
     out = Path(out)
     if out.exists():
         raise HistoryError(f"{out} exists already; choose a new folder")
+    n = len(poses_own)
+    times = np.arange(n) * step_s if times_s is None else np.asarray(times_s, dtype=np.float64)
+    if len(times) != n or (n > 1 and np.diff(np.round(times, 3)).min() <= 0):
+        raise HistoryError(f"write_history needs {n} times that increase by >= 1 ms")
+    if actions is not None and (len(actions) != n or set(actions) - set(ACTIONS)):
+        raise HistoryError(f"write_history needs {n} actions from {ACTIONS}")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="." + out.name, dir=out.parent))
     try:
@@ -275,8 +286,12 @@ def write_history(
                 pose = SE2(*p)
                 name = f"images/{i:06d}.png"
                 Image.fromarray(rgb[i]).save(tmp / name, compress_level=1)
-                row = [f"{i * step_s:.3f}", f"{pose.x_m:.4f}", f"{pose.y_m:.4f}"]
-                row += [f"{pose.yaw_rad:.6f}", "" if prev is None else action_between(prev, pose)]
+                if actions is not None:
+                    action = actions[i]
+                else:
+                    action = "" if prev is None else action_between(prev, pose)
+                row = [f"{times[i]:.3f}", f"{pose.x_m:.4f}", f"{pose.y_m:.4f}"]
+                row += [f"{pose.yaw_rad:.6f}", action]
                 row.append(name)
                 if depth_m is not None:
                     dname = f"depth/{i:06d}.png"
