@@ -51,11 +51,18 @@ def episode_run(
     student: Annotated[
         str, typer.Option(help="search (the default student) | paper (the paper's, as written).")
     ] = "search",
+    ros_maps: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write the student's obstacle and object maps for ROS map_server here "
+            "(obstacle_map.yaml/.pgm, object_map.yaml/.pgm, in its own frame)."
+        ),
+    ] = None,
 ) -> None:
-    """Run one episode; write metrics.json and episode.png."""
+    """Run one episode; write metrics.json and episode.png (and --ros-maps)."""
     from connav import viz
     from connav.agent import AgentConfig
-    from connav.eval.episode import METHODS, EpisodeRunner, TransferConfig
+    from connav.eval.episode import METHODS, EpisodeRunner, TransferConfig, student_ros_maps
     from connav.eval.plots import episode_outcome_figure
     from connav.fileio import atomic_write_many
     from connav.world.scene import Scene
@@ -66,6 +73,8 @@ def episode_run(
         if scenario not in ("start", "start_goal"):
             raise ConnavError(f"unknown scenario {scenario!r} (known: start, start_goal)")
         start_pose = parse_pose(start) if start is not None else None
+        if ros_maps is not None and ros_maps.exists() and not ros_maps.is_dir():
+            raise ConnavError(f"--ros-maps {ros_maps} is a file, not a folder")
         remote = None
         if teacher is not None:
             from connav.transfer.network import RemoteTeacher
@@ -102,7 +111,11 @@ def episode_run(
         if gif:
             viz.save_gif(runner.sim, ep.student_start, tr.poses_own, out / "episode.gif")
         text = json.dumps({**res.record(), "episode": ep.to_json()}, indent=1) + "\n"
-        atomic_write_many({out / "metrics.json": text.encode()})
+        files = {out / "metrics.json": text.encode()}
+        if ros_maps is not None:
+            ros_maps.mkdir(parents=True, exist_ok=True)
+            files.update(student_ros_maps(res.student, ros_maps))
+        atomic_write_many(files)  # the metrics and the maps: all or none
     except (ConnavError, OSError) as exc:
         _fail(exc)
     typer.echo(json.dumps(res.record()))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,9 @@ from connav.data.history import History, record_history
 from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
+from connav.mapping.merge import merge_channels
 from connav.mapping.object_map import TEACHER_MAP_CONFIGS
+from connav.mapping.ros_maps import probability_to_ros, ros_map_files
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import DEFAULT_HEAD, CellMatcher, load_cell_head
 from connav.search_student import SearchStudent
@@ -360,6 +363,20 @@ class EpisodeRunner:
             entered,
             nearest,
         )
+
+
+def student_ros_maps(student: Student, folder: Path) -> dict[Path, bytes]:
+    """The student's maps at the end of its episode as ``map_server`` YAML + PGM files in
+    ``folder`` (its own frame, the start pose): ``obstacle_map`` (trinary) and
+    ``object_map`` (``scale``, 100·P(target); its own views max-merged with the teacher's
+    aligned maps, as it plans on), for :func:`connav.fileio.atomic_write_many`."""
+    student.flush_views()
+    occ = student.occupancy
+    files = ros_map_files(folder / "obstacle_map.yaml", *occ.to_ros("obstacle_map.pgm"))
+    prob, _ = merge_channels(student.object_map.probability(), student.teacher_aligned)
+    meta, img = probability_to_ros(prob, student.grid, "object_map.pgm")
+    files.update(ros_map_files(folder / "object_map.yaml", meta, img))
+    return files
 
 
 def _approach(

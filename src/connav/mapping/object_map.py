@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy import sparse
@@ -35,7 +37,9 @@ from scipy.special import expit
 
 from connav.config import CameraConfig
 from connav.errors import ConnavError
+from connav.fileio import atomic_write_many
 from connav.geometry import SE2, GridSpec, wrap_angle
+from connav.mapping.ros_maps import probability_to_ros, ros_map_files
 from connav.world.render import pinhole_directions
 
 ESTIMATORS = ("paper", "bearing")
@@ -299,6 +303,19 @@ class ObjectMap:
             self._prob.flags.writeable = False
             self._prob_of = lo
         return self._prob
+
+    def to_ros(self, image: str = "map.pgm") -> tuple[dict[str, Any], np.ndarray]:
+        """The probability as ``map_server`` reads it (``scale`` mode, the cell value is
+        100·p): :func:`connav.mapping.ros_maps.probability_to_ros`."""
+        return probability_to_ros(self.probability(), self.grid, image)
+
+    def save_ros(self, path_yaml: Path) -> None:
+        """Write ``path_yaml`` and its PGM beside it (same stem), both or neither; creates
+        the folder."""
+        p = Path(path_yaml)
+        files = ros_map_files(p, *self.to_ros(image=p.with_suffix(".pgm").name))
+        p.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_many(files)
 
     def covered(self) -> np.ndarray:
         """Cells that at least one view covered."""

@@ -38,12 +38,12 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 from scipy.special import expit
 
 from connav.config import CameraConfig
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2, GridSpec, disk_cells
+from connav.mapping.ros_maps import ros_map_files
 from connav.world.render import pinhole_directions
 
 # map_server's trinary PGM values (what map_saver writes) and the thresholds that read them
@@ -336,9 +336,6 @@ class OccupancyMap:
         pgm = p.with_suffix(".pgm")
         if pgm == p:
             raise ValueError(f"save_ros needs a YAML path, not the PGM's own name: {p}")
-        meta, img = self.to_ros(image=pgm.name)
-        rows, cols = img.shape
-        pgm_bytes = f"P5\n{cols} {rows}\n255\n".encode("ascii") + img.tobytes()
-        text = yaml.safe_dump(meta, sort_keys=False, default_flow_style=None)
+        files = ros_map_files(p, *self.to_ros(image=pgm.name))
         p.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_many({p: text.encode("utf-8"), pgm: pgm_bytes})
+        atomic_write_many(files)
