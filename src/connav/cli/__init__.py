@@ -3,8 +3,8 @@
 Bad input gives one line ``error: ...`` on stderr and exit status 1; nothing half-written.
 
 One module per command group: ``scene``, ``episode``, ``head`` (and ``retrieval``),
-``history`` (and ``localizer-eval``), ``proxy``, ``sweep`` (and ``report``, ``reproduce``,
-``bench``, ``demo``); ``common`` holds the root ``app`` and the shared parsers.
+``history`` (and ``localizer-eval``), ``proxy``, ``dataset``, ``sweep`` (and ``report``,
+``reproduce``, ``bench``, ``demo``); ``common`` holds the root ``app`` and the shared parsers.
 """
 
 from __future__ import annotations
@@ -15,7 +15,15 @@ import typer
 
 # Importing a command module registers its top-level commands on ``app`` (in this order:
 # retrieval, localizer-eval, sweep, ...); the groups follow, in the order of ``--help``.
-from connav.cli import episode, head, history, proxy, scene, sweep  # noqa: F401 (sweep: registers)
+from connav.cli import (  # noqa: F401 (sweep: registers)
+    dataset,
+    episode,
+    head,
+    history,
+    proxy,
+    scene,
+    sweep,
+)
 from connav.cli.common import app, parse_pose, parse_seeds
 from connav.errors import ConnavError
 
@@ -24,6 +32,7 @@ app.add_typer(episode.episode_app, name="episode")
 app.add_typer(head.head_app, name="head")
 app.add_typer(history.history_app, name="history")
 app.add_typer(proxy.proxy_app, name="proxy")
+app.add_typer(dataset.dataset_app, name="dataset")
 
 __all__ = ["app", "main", "parse_pose", "parse_seeds"]
 
