@@ -308,7 +308,8 @@ def episode_pictures(rows: list[dict[str, Any]], meta: dict[str, str]) -> list[t
     if not picked:
         return []
     cfg = sweep_from_dict(yaml.safe_load(meta["config"]))
-    plans, _ = resolve(cfg)
+    plans, tasks = resolve(cfg)
+    by_key = {t.key(): t for t in tasks}
     worker = episode_worker(cfg, {p.key: p.scene for p in plans})
     out = []
     for r in picked:
@@ -316,6 +317,7 @@ def episode_pictures(rows: list[dict[str, Any]], meta: dict[str, str]) -> list[t
             r["scene"], r["scenario"], r["target_id"], r["seed"], r["method"], r["p_e"],
             r["localizer"],
         )  # fmt: skip
+        task = by_key.get(task.key(), task)  # an episodes file's task carries its start
         outcome = worker.outcome(task)
         again = outcome.record()
         same = all(again[k] == r[k] for k in ("success", "spl", "steps", "end_reason"))

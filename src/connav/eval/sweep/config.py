@@ -10,6 +10,11 @@ validation.
   proxy instead of one built from the episode's own teacher drive; such a proxy runs its
   learned localiser, so ``localizer`` must be ``learned``. Its rows carry ``teacher`` and
   ``transfer_error`` (in ``extra``). See ``docs/network.md``.
+* **An episodes file.** With ``episodes`` (a habitat-schema ``.json.gz``, as ``connav dataset
+  export`` writes) the file states each episode's scene, scenario, target, seed and start,
+  so ``scenes``, ``scenarios``, ``targets`` and ``seeds`` keep their defaults; the methods,
+  P^E and the student's settings apply to every episode of it. The file is read and every
+  episode checked here (see :mod:`connav.data.habitat` and ``docs/ecosystem_habitat.md``).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
@@ -29,6 +34,9 @@ from connav.errors import ConnavError
 from connav.eval.episode import LOCALIZERS, METHODS
 from connav.transfer.localizers import ANCHORS
 from connav.transfer.network import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, RemoteTeacher
+
+if TYPE_CHECKING:
+    from connav.data.habitat import DatasetEpisode
 
 PRESETS = ("paper", "search")
 _HOUSE_PREFIX = "house:"
@@ -47,7 +55,8 @@ class SweepConfig:
     the localiser's hypotheses ``proposed`` merges (the paper's top N = 5). ``teacher``: a
     remote proxy (``tcp://HOST:PORT``) that every ``proposed`` episode asks instead, with its
     CurveZMQ keys (``teacher_key``: its public ``NAME.key``; ``client_key``: the students'
-    ``NAME.key_secret``) and the student's wait for one reply and retries.
+    ``NAME.key_secret``) and the student's wait for one reply and retries. ``episodes``: a
+    habitat-schema episodes file (``.json.gz``) to run instead of the grid's episodes.
     """
 
     scenes: tuple[str, ...] = ("house:0",)
@@ -67,6 +76,11 @@ class SweepConfig:
     client_key: str | None = None
     teacher_timeout_s: float = DEFAULT_TIMEOUT_S
     teacher_retries: int = DEFAULT_RETRIES
+    episodes: str | None = None
+
+
+# The grid's episode axes: an episodes file states them itself.
+_EPISODE_AXES = ("scenes", "scenarios", "targets", "seeds")
 
 
 def preset(name: str) -> SweepConfig:
@@ -162,8 +176,37 @@ def house_seed(spec: str) -> int | None:
     return int(text)
 
 
+def check_episodes(cfg: SweepConfig) -> list[DatasetEpisode]:
+    """The episodes of ``cfg.episodes`` (``DatasetEpisode``), read and checked, each one's
+    scene folder found; refused naming the field, the episode index and its field."""
+    from connav.data.habitat import read_dataset, scene_folder
+
+    assert cfg.episodes is not None
+    if not cfg.episodes:
+        raise field_error("episodes", "is an empty string")
+    for name in _EPISODE_AXES:
+        if getattr(cfg, name) != SweepConfig.__dataclass_fields__[name].default:
+            raise field_error(
+                name,
+                "does not apply with 'episodes' (the file states each episode's scene, "
+                "scenario, target and seed)",
+            )
+    try:
+        episodes = read_dataset(cfg.episodes)
+        for ep in episodes:
+            try:
+                scene_folder(ep.scene_id, cfg.episodes)
+            except ConnavError as exc:
+                raise ConnavError(f"{cfg.episodes}: episodes[{ep.index}].{exc}") from exc
+    except ConnavError as exc:
+        raise field_error("episodes", str(exc)) from exc
+    return episodes
+
+
 def validate(cfg: SweepConfig) -> None:
     """Refuse a broken config, naming the field; needs no scene (see :func:`resolve`)."""
+    if cfg.episodes is not None:
+        check_episodes(cfg)
     if not cfg.scenes:
         raise field_error("scenes", "is empty")
     for i, spec in enumerate(cfg.scenes):

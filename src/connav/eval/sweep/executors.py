@@ -111,6 +111,7 @@ class _Worker:
             agent=self.settings.agent,
             transfer=transfer,
             teacher=self.settings.teacher,
+            student_start=task.start,
         )
 
 

@@ -9,6 +9,11 @@ scenes they run on (:func:`resolve`).
 * **Order and grouping.** Tasks come in a fixed order: scene, scenario, target, seed, then
   the methods as listed and P^E as listed. The tasks of one (scene, scenario, target, seed)
   form a *group* that one worker runs in order (see :mod:`connav.eval.sweep.executors`).
+* **An episodes file.** With ``episodes`` the tasks are the file's episodes in its order
+  (each with its methods and P^E), on the scene folder each ``scene_id`` names; the folder's
+  path is the row's ``scene``, and the file's start is the student's (``Task.start``), so an
+  exported episode runs as the grid's own episode does, row for row. An episode's teacher
+  drive is made from its (scenario, target, seed), as the grid's is.
 """
 
 from __future__ import annotations
@@ -18,7 +23,14 @@ from pathlib import Path
 from typing import NamedTuple
 
 from connav.errors import ConnavError
-from connav.eval.sweep.config import SweepConfig, field_error, house_seed, validate
+from connav.eval.sweep.config import (
+    SweepConfig,
+    check_episodes,
+    field_error,
+    house_seed,
+    validate,
+)
+from connav.geometry import SE2
 from connav.world.scene import Scene
 
 NO_P_E = -1.0  # key sentinel: the row has no P^E
@@ -26,7 +38,9 @@ NO_LOCALIZER = ""  # key sentinel: the row has no localiser
 
 
 class Task(NamedTuple):
-    """One episode of a sweep; ``p_e`` and ``localizer`` are None where they do not apply."""
+    """One episode of a sweep; ``p_e`` and ``localizer`` are None where they do not apply;
+    ``start`` (world frame) is an episodes file's student start, None for the generated one.
+    The start is not part of the key: a file's (scene, scenario, target, seed) are unique."""
 
     scene: str
     scenario: str
@@ -35,6 +49,7 @@ class Task(NamedTuple):
     method: str
     p_e: float | None
     localizer: str | None
+    start: SE2 | None = None
 
     def key(self) -> tuple[str, str, str, float, str, int, int]:
         """The store's primary key, with the sentinels for None."""
@@ -52,17 +67,31 @@ class Task(NamedTuple):
 def expand_tasks(cfg: SweepConfig, target_ids: dict[str, list[int]]) -> list[Task]:
     """Every task of the grid in the fixed order (scene, scenario, target, seed, method,
     P^E); ``target_ids`` are each scene's resolved targets (see :func:`resolve`)."""
-    variants: list[tuple[float | None, str | None]] = (
-        [(pe, "synthetic") for pe in cfg.p_errors]
-        if cfg.localizer == "synthetic"
-        else [(None, cfg.localizer)]
-    )
+    variants = _variants(cfg)
     return [
         Task(scene, scenario, target, seed, method, pe, loc)
         for scene in cfg.scenes
         for scenario in cfg.scenarios
         for target in target_ids[scene]
         for seed in cfg.seeds
+        for method in cfg.methods
+        for pe, loc in (variants if method == "proposed" else [(None, None)])
+    ]
+
+
+def _variants(cfg: SweepConfig) -> list[tuple[float | None, str | None]]:
+    """The (P^E, localiser) runs of ``proposed``."""
+    if cfg.localizer == "synthetic":
+        return [(pe, "synthetic") for pe in cfg.p_errors]
+    return [(None, cfg.localizer)]
+
+
+def _method_tasks(
+    cfg: SweepConfig, scene: str, scenario: str, target: int, seed: int, start: SE2 | None
+) -> list[Task]:
+    variants = _variants(cfg)
+    return [
+        Task(scene, scenario, target, seed, method, pe, loc, start)
         for method in cfg.methods
         for pe, loc in (variants if method == "proposed" else [(None, None)])
     ]
@@ -111,6 +140,8 @@ def resolve(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
     marked undetectable is left out of the tasks (see :attr:`ScenePlan.undetectable`)."""
     from connav.world.houses import generate_house
 
+    if cfg.episodes is not None:
+        return _resolve_episodes(cfg)
     validate(cfg)
     plans: list[ScenePlan] = []
     ids: dict[str, list[int]] = {}
@@ -148,3 +179,55 @@ def resolve(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
         plan.undetectable = [v for v in ids[spec] if v in lost]
         ids[spec] = [v for v in ids[spec] if v not in lost]
     return plans, expand_tasks(cfg, ids)
+
+
+def _resolve_episodes(cfg: SweepConfig) -> tuple[list[ScenePlan], list[Task]]:
+    """:func:`resolve` for an episodes file: its scenes loaded, each episode's target and
+    start checked (on the scene's navigation grid, as the simulator will), the tasks in the
+    file's order."""
+    from connav.config import WorldConfig
+    from connav.data.habitat import scene_folder
+    from connav.world.navgrid import NavGrid
+
+    assert cfg.episodes is not None
+    validate(cfg)
+    episodes = check_episodes(cfg)
+    world = WorldConfig()  # what EpisodeRunner runs on
+    navs: dict[str, NavGrid] = {}
+    plans: dict[str, ScenePlan] = {}
+    keys: dict[tuple[str, str, int, int], int] = {}
+    tasks: list[Task] = []
+    for ep in episodes:
+        at = f"{cfg.episodes}: episodes[{ep.index}]"
+        folder = scene_folder(ep.scene_id, cfg.episodes)
+        key = str(folder)
+        if key not in plans:
+            try:
+                plans[key] = ScenePlan(key, folder, Scene.load(folder))
+            except ConnavError as exc:
+                raise field_error("episodes", f"{at}.scene_id: {exc}") from exc
+            navs[key] = NavGrid.from_scene(plans[key].scene, world.robot, world.map.resolution_m)
+        plan = plans[key]
+        try:
+            navs[key].check_pose(ep.student_start)
+        except ConnavError as exc:
+            raise field_error("episodes", f"{at}.start_position: {exc}") from exc
+        obj = next((o for o in plan.scene.targets if o.id == ep.target_id), None)
+        if obj is None:
+            raise field_error(
+                "episodes", f"{at}.goal_object_id: {ep.target_id} is not a target id of {key}"
+            )
+        # Two scene ids may name one folder (FOLDER and FOLDER/scene.glb): keys stay unique.
+        row = (key, ep.scenario, ep.target_id, ep.seed)
+        if row in keys:
+            raise field_error(
+                "episodes",
+                f"{at}: the same scene, scenario, target and seed as episodes[{keys[row]}]",
+            )
+        keys[row] = ep.index
+        if not obj.detectable:
+            if ep.target_id not in plan.undetectable:
+                plan.undetectable.append(ep.target_id)
+            continue
+        tasks.extend(_method_tasks(cfg, key, ep.scenario, ep.target_id, ep.seed, ep.student_start))
+    return list(plans.values()), tasks
