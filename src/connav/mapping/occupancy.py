@@ -43,7 +43,7 @@ from scipy.special import expit
 from connav.config import CameraConfig
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2, GridSpec, disk_cells
-from connav.mapping.ros_maps import ros_map_files
+from connav.mapping.ros_maps import map_server_fields, ros_map_files, top_row_first
 from connav.world.render import pinhole_directions
 
 # map_server's trinary PGM values (what map_saver writes) and the thresholds that read them
@@ -317,17 +317,8 @@ class OccupancyMap:
         img = np.full(g.shape, ROS_UNKNOWN, dtype=np.uint8)
         img[self.free] = ROS_FREE
         img[self.occupied] = ROS_OCCUPIED
-        meta: dict[str, Any] = {
-            "image": image,
-            "resolution": float(g.resolution_m),
-            "origin": [float(g.origin_x_m), float(g.origin_y_m), 0.0],
-            "negate": 0,
-            "occupied_thresh": ROS_OCCUPIED_THRESH,
-            "free_thresh": ROS_FREE_THRESH,
-            "mode": "trinary",
-        }
-        # Grid row 0 is the lowest y; an image's row 0 is its top.
-        return meta, np.ascontiguousarray(img[::-1])
+        meta = map_server_fields(g, image, "trinary", ROS_OCCUPIED_THRESH, ROS_FREE_THRESH)
+        return meta, top_row_first(img)
 
     def save_ros(self, path_yaml: Path) -> None:
         """Write ``path_yaml`` and the binary PGM (``P5``) beside it, same stem, both or

@@ -36,17 +36,31 @@ def probability_to_ros(
     if not np.all(np.isfinite(p)) or (p.size and (p.min() < 0 or p.max() > 1)):
         raise ValueError("probabilities must be finite and in [0, 1]")
     img = np.round(255.0 * (1.0 - p)).astype(np.uint8)
-    meta: dict[str, Any] = {
+    meta = map_server_fields(
+        grid, image, "scale", PROBABILITY_OCCUPIED_THRESH, PROBABILITY_FREE_THRESH
+    )
+    return meta, top_row_first(img)
+
+
+def map_server_fields(
+    grid: GridSpec, image: str, mode: str, occupied_thresh: float, free_thresh: float
+) -> dict[str, Any]:
+    """A ``map_server`` YAML's fields for ``grid``: ``origin`` is the map-frame pose of the
+    lower-left corner of cell ``(0, 0)`` [m], ``image`` the PGM's name relative to the YAML."""
+    return {
         "image": image,
         "resolution": float(grid.resolution_m),
         "origin": [float(grid.origin_x_m), float(grid.origin_y_m), 0.0],
         "negate": 0,
-        "occupied_thresh": PROBABILITY_OCCUPIED_THRESH,
-        "free_thresh": PROBABILITY_FREE_THRESH,
-        "mode": "scale",
+        "occupied_thresh": occupied_thresh,
+        "free_thresh": free_thresh,
+        "mode": mode,
     }
-    # Grid row 0 is the lowest y; an image's row 0 is its top.
-    return meta, np.ascontiguousarray(img[::-1])
+
+
+def top_row_first(img: np.ndarray) -> np.ndarray:
+    """A grid image (row 0 the lowest y) as a PGM's rows (row 0 the top)."""
+    return np.ascontiguousarray(img[::-1])
 
 
 def ros_map_files(path_yaml: Path, meta: dict[str, Any], img: np.ndarray) -> dict[Path, bytes]:
