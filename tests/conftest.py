@@ -17,6 +17,8 @@ poses used in tests sit on cell centres and never on a cell boundary.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -137,3 +139,34 @@ def house() -> World:
         NavGrid.from_scene(scene, RobotConfig(), cfg.map.resolution_m),
         cfg,
     )
+
+
+def read_pgm(path: Path) -> np.ndarray:
+    """A binary PGM (P5, maxval 255) as ``(rows, cols)`` uint8, row 0 the file's first."""
+    data = path.read_bytes()
+    magic, size, maxval, pixels = data.split(b"\n", 3)
+    assert magic == b"P5" and maxval == b"255"
+    w, h = (int(v) for v in size.split())
+    assert len(pixels) == w * h
+    return np.frombuffer(pixels, dtype=np.uint8).reshape(h, w)
+
+
+def tiny_proxy(world: World) -> Any:
+    """A proxy over 8 views of 64 px along a line of ``world``, with a synthetic localiser at
+    P^E 0 whose answer is fixed (the first view's pose): the same request always gets the
+    same reply."""
+    from connav.config import CameraConfig
+    from connav.data.history import record_history
+    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
+    from connav.perception.cellhead import CellMatcher
+    from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+    from connav.transfer.proxy import StudentProxy
+
+    poses = np.array([[1.0 + 0.5 * i, 2.0, 0.3 * i] for i in range(8)])
+    history = record_history(world.renderer, poses, CameraConfig(width_px=64, height_px=64))
+    matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
+    truth = history.pose(0)
+    loc = SyntheticLocalizer(
+        PlaceClasses(history.poses), 0.0, lambda _img: truth, np.random.default_rng(0)
+    )
+    return StudentProxy(history, matcher, loc)

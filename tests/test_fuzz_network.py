@@ -13,17 +13,12 @@ from collections.abc import Iterator
 from typing import Any
 
 import cbor2
-import numpy as np
 import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from connav.config import CameraConfig
-from connav.data.history import record_history
-from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
-from connav.perception.cellhead import CellMatcher
-from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
+from conftest import tiny_proxy
 from connav.transfer.messages import (
     MAX_MESSAGE_BYTES,
     VERSION,
@@ -35,7 +30,7 @@ from connav.transfer.messages import (
     encode,
 )
 from connav.transfer.network import SOCKET_LIMIT_BYTES, ProxyServer
-from connav.transfer.proxy import StudentProxy, encode_image
+from connav.transfer.proxy import encode_image
 
 fuzz = settings(
     max_examples=500,
@@ -48,15 +43,8 @@ REPLY_WAIT_MS = 10_000
 
 @pytest.fixture(scope="module")
 def served(tiny) -> Iterator[dict[str, Any]]:  # type: ignore[no-untyped-def]
-    poses = np.array([[1.0 + 0.5 * i, 2.0, 0.3 * i] for i in range(8)])
-    history = record_history(tiny.renderer, poses, CameraConfig(width_px=64, height_px=64))
-    matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
-    truth = history.pose(0)
-    # P^E 0 and a fixed answer: the same request always gets the same reply.
-    loc = SyntheticLocalizer(
-        PlaceClasses(history.poses), 0.0, lambda _img: truth, np.random.default_rng(0)
-    )
-    proxy = StudentProxy(history, matcher, loc)
+    proxy = tiny_proxy(tiny)  # a fixed answer: the same request always gets the same reply
+    history, matcher = proxy.history, proxy.matcher
     code = matcher.target_code(history.rgb[3:4])[0]
     valid = [
         encode(ObjectMapQuery(11, code=code)),

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 import zmq
 
+from conftest import tiny_proxy
 from connav.errors import ConnavError
 from connav.geometry import SE2
 from connav.transfer.localizers import PlaceClasses, SyntheticLocalizer
@@ -331,20 +332,7 @@ def test_stop_abandons_an_answer_past_the_deadline(ctx, dealers) -> None:  # typ
 
 @pytest.fixture(scope="module")
 def proxy(tiny):  # type: ignore[no-untyped-def]
-    from connav.config import CameraConfig
-    from connav.data.history import record_history
-    from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
-    from connav.perception.cellhead import CellMatcher
-    from connav.transfer.proxy import StudentProxy
-
-    poses = np.array([[1.0 + 0.5 * i, 2.0, 0.3 * i] for i in range(8)])
-    history = record_history(tiny.renderer, poses, CameraConfig(width_px=64, height_px=64))
-    matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
-    truth = history.pose(0)
-    loc = SyntheticLocalizer(
-        PlaceClasses(history.poses), 0.0, lambda _img: truth, np.random.default_rng(0)
-    )
-    return StudentProxy(history, matcher, loc)
+    return tiny_proxy(tiny)
 
 
 def test_concurrent_students_get_the_in_process_answers(proxy) -> None:  # type: ignore[no-untyped-def]

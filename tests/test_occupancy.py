@@ -12,7 +12,7 @@ import pytest
 import yaml
 from scipy import ndimage
 
-from conftest import World
+from conftest import World, read_pgm
 from connav.config import CameraConfig
 from connav.geometry import SE2, GridSpec
 from connav.mapping.occupancy import OccupancyConfig, OccupancyMap
@@ -351,15 +351,6 @@ def test_to_ros_by_hand(small_map: OccupancyMap) -> None:
     p = (255 - img.astype(float)) / 255
     np.testing.assert_array_equal(p > 0.65, np.flipud(small_map.occupied))
     np.testing.assert_array_equal(p < 0.196, np.flipud(small_map.free))
-
-
-def read_pgm(path: Path) -> np.ndarray:
-    data = path.read_bytes()
-    magic, size, maxval, pixels = data.split(b"\n", 3)
-    assert magic == b"P5" and maxval == b"255"
-    w, h = (int(v) for v in size.split())
-    assert len(pixels) == w * h
-    return np.frombuffer(pixels, dtype=np.uint8).reshape(h, w)
 
 
 def test_save_ros_round_trip(small_map: OccupancyMap, tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from conftest import read_pgm
 from connav.cli import app
 from connav.config import CameraConfig
 from connav.geometry import SE2, GridSpec
@@ -29,16 +30,6 @@ MAP_SERVER_KEYS = {
     "free_thresh",
     "mode",
 }
-
-
-def read_pgm(path: Path) -> np.ndarray:
-    """A binary PGM (P5, maxval 255) as ``(rows, cols)`` uint8, row 0 the file's first."""
-    data = path.read_bytes()
-    magic, size, maxval, pixels = data.split(b"\n", 3)
-    assert magic == b"P5" and maxval == b"255"
-    w, h = (int(v) for v in size.split())
-    assert len(pixels) == w * h
-    return np.frombuffer(pixels, dtype=np.uint8).reshape(h, w)
 
 
 def map_server_load(path_yaml: Path) -> tuple[dict[str, Any], np.ndarray]:
