@@ -220,3 +220,21 @@ def test_the_shipped_heads_by_name() -> None:
     # The paper's preset keeps the head its published rows were run with.
     assert preset("paper").agent.cell_head == "features"
     assert preset("search").agent.cell_head == "colour"
+
+
+def test_scores_of_many_targets_are_each_target_s_scores() -> None:
+    """One matrix product for B targets: each row is :meth:`scores` of that target to float
+    rounding, exactly for one target; shapes checked."""
+    head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=4, colour_bins=0))
+    rng = np.random.default_rng(3)
+    cells = rng.standard_normal((5, 3, 2, 4)).astype(np.float32)
+    targets = rng.standard_normal((6, 4)).astype(np.float32)
+    many = head.scores_many(targets, cells)
+    assert many.shape == (6, 5, 3, 2) and many.dtype == np.float32
+    for t, got in zip(targets, many, strict=True):
+        np.testing.assert_allclose(got, head.scores(t, cells), rtol=1e-5, atol=1e-5)
+    assert np.array_equal(head.scores_many(targets[:1], cells)[0], head.scores(targets[0], cells))
+    with pytest.raises(ValueError, match=r"\(B, D\)"):
+        head.scores_many(targets[0], cells)
+    with pytest.raises(ValueError, match="length 4"):
+        head.scores_many(np.zeros((2, 3)), cells)

@@ -65,6 +65,23 @@ class Gated:
         return request
 
 
+class Batching(Gated):
+    """:class:`Gated` with ``handle_many``: records the size of every batch it is given;
+    ``fail`` makes ``handle_many`` raise (the pool then asks ``handle`` one by one)."""
+
+    def __init__(self, fail: bool = False) -> None:
+        super().__init__()
+        self.fail = fail
+        self.batches: list[int] = []
+
+    def handle_many(self, requests: list[bytes]) -> list[bytes]:
+        with self._lock:
+            self.batches.append(len(requests))
+        if self.fail:
+            raise RuntimeError("the batch path is broken")
+        return [self.handle(r) for r in requests]
+
+
 class Sleepy:
     """Echoes a request after ``delay_s``; counts its calls."""
 
@@ -273,11 +290,13 @@ def test_pool_options_are_checked(tmp_path: Path) -> None:
         ({"queue_size": 0}, "--queue"),
         ({"peer_queue": 0}, "peer_queue"),
         ({"peer_in_flight": -1}, "peer_in_flight"),
+        ({"batch": 0}, "--batch"),
     ):
         with pytest.raises(ConnavError, match=f"{name} must be an integer >= 1"):
             ProxyServer(Sleepy(0), "tcp://127.0.0.1:0", **kwargs)
     assert_error(run("proxy", "serve", "--history", tmp_path, "--workers", 0), "--workers")
     assert_error(run("proxy", "serve", "--history", tmp_path, "--queue", 0), "--queue")
+    assert_error(run("proxy", "serve", "--history", tmp_path, "--batch", 0), "--batch")
 
 
 def test_stop_answers_what_it_can_and_leaves_no_thread(ctx, dealers, caplog) -> None:  # type: ignore[no-untyped-def]
@@ -335,9 +354,99 @@ def proxy(tiny):  # type: ignore[no-untyped-def]
     return tiny_proxy(tiny)
 
 
-def test_concurrent_students_get_the_in_process_answers(proxy) -> None:  # type: ignore[no-untyped-def]
+def _queue_behind_a_held_request(
+    ctx: zmq.Context[Any], dealers: list[zmq.Socket[Any]], server: ProxyServer, h: Gated, n: int
+) -> tuple[zmq.Socket[Any], list[zmq.Socket[Any]]]:
+    """A request that holds the one worker, then one request (ids 1..n) from each of ``n``
+    more students; returns once the server has read them all (bounded), the worker held."""
+    assert server.endpoint is not None
+    first = dealer(ctx, dealers, server.endpoint)
+    first.send(query(100, b"block"))
+    assert h.started.wait(WAIT_S)
+    socks = [dealer(ctx, dealers, server.endpoint) for _ in range(n)]
+    for i, s in enumerate(socks):
+        s.send(query(i + 1))
+    end = time.monotonic() + WAIT_S
+    while server.waiting() < n + 1:  # the held request and the n behind it
+        assert time.monotonic() < end, f"the server did not read {n} requests in {WAIT_S} s"
+        time.sleep(0.01)
+    return first, socks
+
+
+def _replies_in_order(first: zmq.Socket[Any], socks: list[zmq.Socket[Any]]) -> None:
+    assert cbor2.loads(receive(first, 1)[0])["id"] == 100
+    for i, s in enumerate(socks):
+        assert cbor2.loads(receive(s, 1)[0])["id"] == i + 1
+
+
+@pytest.mark.parametrize("batch, sizes", [(8, [6]), (4, [4, 2])])
+def test_a_worker_takes_what_waits_in_one_batch(ctx, dealers, batch, sizes) -> None:  # type: ignore[no-untyped-def]
+    """One worker held by a request; six students' requests wait; once it is free they go
+    to ``handle_many`` in batches of at most ``batch``, each student's reply its own."""
+    h = Batching()
+    with ProxyServer(h, "tcp://127.0.0.1:0", workers=1, batch=batch) as server:
+        first, socks = _queue_behind_a_held_request(ctx, dealers, server, h, 6)
+        h.gate.set()
+        _replies_in_order(first, socks)
+    assert h.batches == sizes  # the first request came alone: handle, not handle_many
+    assert server.stats.ok == server.stats.requests == 7
+
+
+def test_a_failing_batch_is_answered_one_by_one(ctx, dealers) -> None:  # type: ignore[no-untyped-def]
+    h = Batching(fail=True)
+    with ProxyServer(h, "tcp://127.0.0.1:0", workers=1) as server:
+        first, socks = _queue_behind_a_held_request(ctx, dealers, server, h, 3)
+        h.gate.set()
+        _replies_in_order(first, socks)
+    assert h.batches == [3]
+    assert sorted(h.seen) == [1, 2, 3, 100]  # each asked once more through handle
+    assert server.stats.ok == 4
+
+
+def _blas_threads() -> int:
+    import threadpoolctl
+
+    return min(i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas")
+
+
+def test_numpy_s_blas_runs_on_one_thread_while_a_pool_serves() -> None:
+    """Several workers: one BLAS thread each while any such server runs (overlapping servers
+    counted); the process's setting is back once the last stops; one worker leaves it."""
+    import threadpoolctl
+
+    with threadpoolctl.threadpool_limits(2, user_api="blas"):
+        before = _blas_threads()
+        with ProxyServer(Sleepy(0), "tcp://127.0.0.1:0", workers=1):
+            assert _blas_threads() == before
+        a = ProxyServer(Sleepy(0), "tcp://127.0.0.1:0", workers=2).start()
+        b = ProxyServer(Sleepy(0), "tcp://127.0.0.1:0", workers=2).start()
+        assert _blas_threads() == 1
+        a.stop()
+        assert _blas_threads() == 1
+        b.stop()
+        assert _blas_threads() == before
+
+
+def _same_answer(got: bytes, want: bytes, batch: int) -> bool:
+    """Byte for byte when each worker takes one request; maps to float rounding (one
+    quantisation step) when object-map queries may be answered together."""
+    if batch == 1 or got == want:
+        return got == want
+    from connav.transfer.messages import ObjectMapReply
+
+    a, b = decode(got), decode(want)
+    if not (isinstance(a, ObjectMapReply) and isinstance(b, ObjectMapReply)):
+        return False
+    return a.request_id == b.request_id and bool(
+        np.abs(a.map.dense() - b.map.dense()).max() <= 1 / 255 + 1e-6
+    )
+
+
+@pytest.mark.parametrize("batch", [1, 8])
+def test_concurrent_students_get_the_in_process_answers(proxy, batch) -> None:  # type: ignore[no-untyped-def]
     """Four students at once, object-map queries (by code and by image: CNN calls in two
-    workers at once) and localize queries: every reply byte for byte the in-process one."""
+    workers at once) and localize queries: with one request per worker turn every reply byte
+    for byte the in-process one; in batches, the same maps to float rounding."""
     from connav.transfer.messages import LocalizeQuery, ObjectMapQuery, encode
     from connav.transfer.proxy import encode_image
 
@@ -349,7 +458,7 @@ def test_concurrent_students_get_the_in_process_answers(proxy) -> None:  # type:
     expected = [proxy.handle(q) for q in queries]
     assert not any(isinstance(decode(e), ErrorReply) for e in expected)
     errors: list[str] = []
-    with ProxyServer(proxy, "tcp://127.0.0.1:0", workers=2) as server:
+    with ProxyServer(proxy, "tcp://127.0.0.1:0", workers=2, batch=batch) as server:
         assert server.endpoint is not None
         ep = server.endpoint
 
@@ -357,7 +466,7 @@ def test_concurrent_students_get_the_in_process_answers(proxy) -> None:  # type:
             with ZmqTransport(ep, timeout_s=30.0, retries=0) as t:
                 for k in range(12):
                     j = (i * 3 + k) % len(queries)
-                    if t.request(queries[j]) != expected[j]:
+                    if not _same_answer(t.request(queries[j]) or b"", expected[j], batch):
                         errors.append(f"student {i}, request {k}")
 
         threads = [threading.Thread(target=student, args=(i,)) for i in range(4)]

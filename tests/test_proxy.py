@@ -224,3 +224,37 @@ def test_a_damaged_geometry_cache_is_made_again(setup) -> None:  # type: ignore[
     code = runner.target_code(target)
     assert np.array_equal(first.object_map(code).indices, again.object_map(code).indices)
     assert len(cache.read_bytes()) > 100  # written whole again
+
+
+def test_a_batch_of_requests_gets_each_request_s_reply(setup) -> None:  # type: ignore[no-untyped-def]
+    """``handle_many``: object-map queries by code answered together, everything else one by
+    one, replies in the requests' order; each the reply of ``handle`` (maps to float rounding:
+    the batch's matrix product sums in another order)."""
+    runner, _target, folder = setup
+    history = load_history(folder)
+    proxy = StudentProxy(history, runner.matcher)
+    codes = [runner.target_code(o.id) for o in runner.scene.targets[:4]]
+    requests = [
+        encode(ObjectMapQuery(1, code=codes[0])),
+        b"\xff not cbor",
+        encode(ObjectMapQuery(3, code=codes[1])),
+        encode(ObjectMapQuery(4, code=np.zeros(len(codes[0]), np.float32))),  # refused
+        encode(ObjectMapQuery(5, image=encode_image(history.rgb[0]))),  # by image: alone
+        encode(ObjectMapQuery(6, code=codes[2])),
+        encode(ObjectMapQuery(7, code=codes[3])),
+    ]
+    got = proxy.handle_many(requests)
+    assert len(got) == len(requests)
+    peaks = 0
+    for request, reply in zip(requests, got, strict=True):
+        want = proxy.handle(request)
+        a, b = decode(reply), decode(want)
+        assert type(a) is type(b) and a.request_id == b.request_id
+        if isinstance(a, ObjectMapReply):
+            assert isinstance(b, ObjectMapReply)
+            np.testing.assert_allclose(a.map.dense(), b.map.dense(), atol=1 / 255 + 1e-6)
+            peaks += int(len(b.map.indices) > 0)
+        else:
+            assert reply == want
+    assert peaks >= 2  # real maps were compared, not only empty ones
+    assert proxy.handle_many(requests[:1]) == [proxy.handle(requests[0])]  # one: exactly

@@ -54,6 +54,12 @@ def proxy_serve(
     queue: Annotated[
         int, typer.Option(help="Requests waiting for a worker; one more gets a 'busy' error reply.")
     ] = 64,
+    batch: Annotated[
+        int,
+        typer.Option(
+            help="Waiting requests one worker answers together (object-map queries share one pass)."
+        ),
+    ] = 8,
 ) -> None:
     """Answer students' object-map and localize queries on a history (its learned localiser
     trains on the first start, then is reused from HISTORY/.connav) with --workers threads.
@@ -79,7 +85,7 @@ def proxy_serve(
         parse_endpoint(bind, "--bind", bind=True)
         if not (math.isfinite(deadline_s) and deadline_s > 0):
             raise ConnavError(f"--deadline-s must be > 0, got {deadline_s}")
-        check_pool_options(workers, queue)
+        check_pool_options(workers, queue, batch=batch)
         if (key is None) != (allow is None):
             raise ConnavError("give both --key and --allow, or neither")
         keys = ServerKeys.load(key, allow) if key is not None and allow is not None else None
@@ -95,7 +101,9 @@ def proxy_serve(
         LOG.info(json.dumps({"event": "loading", "history": str(history), "views": len(h)}))
         proxy = StudentProxy(h, CellMatcher(make_backbone(DEFAULT_BACKBONE)))
         proxy.localizer = learned_localizer(h)  # as `connav history localizer`
-        server = ProxyServer(proxy, bind, keys, deadline_s, workers=workers, queue_size=queue)
+        server = ProxyServer(
+            proxy, bind, keys, deadline_s, workers=workers, queue_size=queue, batch=batch
+        )
     except (ConnavError, OSError) as exc:
         _fail(exc)
 

@@ -335,14 +335,9 @@ class ObjectMap:
 
 def _argmax_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``np.argmax(s, axis=1)`` and the maxima of ``(N, h, w)`` values (the first of equal
-    maxima), one vectorised pass per row: faster than argmax along a short strided axis."""
-    best = s[:, 0, :].copy()
-    best_row = np.zeros(best.shape, dtype=np.int64)
-    for r in range(1, s.shape[1]):
-        better = s[:, r, :] > best
-        best[better] = s[:, r, :][better]
-        best_row[better] = r
-    return best_row, best
+    maxima)."""
+    best_row = np.argmax(s, axis=1)
+    return best_row, np.take_along_axis(s, best_row[:, None, :], axis=1)[:, 0]
 
 
 class StackedViews:
@@ -424,6 +419,8 @@ class StackedViews:
         return len(self.block_range)
 
     def _g(self, sims: np.ndarray) -> np.ndarray:
+        if self.config.calibration == "logit":  # no z-score: the spread is not needed
+            return evidence(sims, self.config, 0.0, 1.0)
         return evidence(sims, self.config, *_spread(sims))
 
     def logodds(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -143,6 +143,26 @@ class CellHead(nn.Module):
         scale = float(self.log_scale.detach().exp())
         return (scale * (c @ t) - float(self.bias.detach())).astype(np.float32)
 
+    def scores_many(self, target_codes: np.ndarray, cell_codes: np.ndarray) -> np.ndarray:
+        """``(B, N, h, w)`` logits of ``B`` target codes ``(B, D)`` against cell codes
+        ``(N, h, w, D)``: :meth:`scores` of each, as one matrix product that reads the cell
+        codes once. Equal to ``B`` calls of :meth:`scores` to float rounding (the product's
+        summation order differs); exactly equal for ``B = 1``."""
+        t = np.asarray(target_codes, dtype=np.float32)
+        if t.ndim != 2:
+            raise ValueError(f"target codes must be (B, D), got {t.shape}")
+        if len(t) == 1:
+            return self.scores(t[0], cell_codes)[None]
+        c = np.asarray(cell_codes, dtype=np.float32)
+        if t.shape[1] != self.config.out_dim or c.shape[-1:] != (self.config.out_dim,):
+            raise ValueError(
+                f"codes must have length {self.config.out_dim}: targets {t.shape}, cells {c.shape}"
+            )
+        scale = float(self.log_scale.detach().exp())
+        flat = c.reshape(-1, c.shape[-1])
+        out = scale * (t @ flat.T) - float(self.bias.detach())
+        return out.astype(np.float32, copy=False).reshape((len(t), *c.shape[:-1]))
+
     def _check(self, x: torch.Tensor | np.ndarray, ndim: int, what: str) -> torch.Tensor:
         t = torch.as_tensor(x, dtype=torch.float32)
         if t.ndim != ndim or t.shape[1] != self.config.in_dim:
@@ -333,6 +353,10 @@ class CellMatcher:
     def scores(self, target_code: np.ndarray, view_codes: np.ndarray) -> np.ndarray:
         """``(N, h, w)`` logits, see :meth:`CellHead.scores`."""
         return self.head.scores(target_code, view_codes)
+
+    def scores_many(self, target_codes: np.ndarray, view_codes: np.ndarray) -> np.ndarray:
+        """``(B, N, h, w)`` logits, see :meth:`CellHead.scores_many`."""
+        return self.head.scores_many(target_codes, view_codes)
 
 
 def _batch(images: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ import zmq
 from connav.errors import ConnavError
 from connav.transfer.keys import ClientKeys, ServerKeys, keygen, parse_endpoint
 from connav.transfer.server import (
+    DEFAULT_BATCH,
     DEFAULT_DEADLINE_S,
     DEFAULT_PEER_IN_FLIGHT,
     DEFAULT_PEER_QUEUE,
@@ -43,6 +44,7 @@ from connav.transfer.workers import Handler as Handler
 # The server (connav.transfer.server, its worker pool in connav.transfer.workers) and the keys
 # (connav.transfer.keys) are named here too, so that these imports keep working.
 __all__ = [
+    "DEFAULT_BATCH",
     "DEFAULT_DEADLINE_S",
     "DEFAULT_PEER_IN_FLIGHT",
     "DEFAULT_PEER_QUEUE",

@@ -88,16 +88,32 @@ class MapAnswers:
         self._shape = codes.shape[:3]
         self._matrix = np.ascontiguousarray(codes.reshape(-1, codes.shape[-1]), dtype=np.float32)
 
+    def probabilities(self, unit_codes: np.ndarray) -> list[np.ndarray]:
+        """The object maps of ``B`` unit target codes ``(B, D)`` (checked by the caller) as
+        ``(rows, cols)`` float32 probability grids, every cell that cannot reach even odds
+        at 0. The head's scores of all ``B`` come from one matrix product, which reads the
+        history's codes once (see ``CellHead.scores_many``)."""
+        codes = np.asarray(unit_codes, dtype=np.float32)
+        all_sims = self.matcher.scores_many(codes, self._matrix)
+        grid = self.views.grid
+        out = []
+        for sims in all_sims:
+            # Only cells that can reach even odds can pass the reply's threshold (p >= 0.5):
+            # the map is summed there alone, every other cell is 0 (below it either way).
+            cells, lo = self.views.peaks(sims.reshape(self._shape))
+            prob = np.zeros(grid.rows * grid.cols, dtype=np.float32)
+            prob[cells] = expit(lo)
+            out.append(prob.reshape(grid.shape))
+        return out
+
     def query(self, unit_code: np.ndarray) -> SparseMap:
         """The sparse map of a unit target code (checked by the caller)."""
-        sims = self.matcher.scores(unit_code, self._matrix).reshape(self._shape)
-        # Only cells that can reach even odds can pass the reply's threshold (p >= 0.5): the
-        # map is summed there alone, every other cell is 0 (below it either way).
-        cells, lo = self.views.peaks(sims)
+        return self.query_many(np.asarray(unit_code)[None])[0]
+
+    def query_many(self, unit_codes: np.ndarray) -> list[SparseMap]:
+        """The sparse maps of ``B`` unit target codes ``(B, D)``; see :meth:`probabilities`."""
         grid = self.views.grid
-        prob = np.zeros(grid.rows * grid.cols, dtype=np.float32)
-        prob[cells] = expit(lo)
-        return sparsify(prob.reshape(grid.shape), grid, self.top_k, 0.5)
+        return [sparsify(p, grid, self.top_k, 0.5) for p in self.probabilities(unit_codes)]
 
 
 class StudentProxy:
@@ -182,6 +198,10 @@ class StudentProxy:
 
     # ------------------------------------------------------------------ queries
     def object_map(self, target_code: np.ndarray) -> SparseMap:
+        return self.answers.query(self._unit_code(target_code))
+
+    def _unit_code(self, target_code: np.ndarray) -> np.ndarray:
+        """A target code checked against the head and scaled to unit length."""
         code = np.asarray(target_code, dtype=np.float32)
         if code.shape != (self.matcher.head.config.out_dim,):
             raise MessageError(
@@ -191,7 +211,7 @@ class StudentProxy:
         norm = float(np.linalg.norm(code))
         if not math.isfinite(norm) or norm < 1e-6:
             raise MessageError("target code must be a non-zero finite vector")
-        return self.answers.query(code / norm)
+        return code / norm
 
     def localize(self, image: np.ndarray) -> LocalizeResult:
         if self.localizer is None:
@@ -226,6 +246,28 @@ class StudentProxy:
             return encode(self.answer(msg))
         except (MessageError, ImageError) as exc:
             return encode(ErrorReply(rid, str(exc)))
+
+    def handle_many(self, requests: list[bytes]) -> list[bytes]:
+        """:meth:`handle` of each request, in order, with the object-map queries that carry a
+        code answered together: one matrix product for all of them reads the history's
+        codes once (a served proxy's workers take waiting requests in batches). Their maps
+        equal :meth:`handle`'s to float rounding; a batch of one is :meth:`handle` exactly."""
+        replies: list[bytes] = [b""] * len(requests)
+        batch: list[tuple[int, int, np.ndarray]] = []  # position, request id, unit code
+        for i, request in enumerate(requests):
+            try:
+                msg = decode(request)
+                if isinstance(msg, ObjectMapQuery) and msg.code is not None:
+                    batch.append((i, msg.request_id, self._unit_code(msg.code)))
+                    continue
+            except (MessageError, ImageError):
+                pass  # handle() writes its error reply
+            replies[i] = self.handle(request)
+        if batch:
+            maps = self.answers.query_many(np.stack([code for _, _, code in batch]))
+            for (i, rid, _), m in zip(batch, maps, strict=True):
+                replies[i] = encode(ObjectMapReply(rid, m))
+        return replies
 
 
 _GEOMETRY_FIELDS = ("cells", "dist", "feat_col", "surf")

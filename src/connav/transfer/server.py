@@ -26,7 +26,7 @@ import zmq
 from connav.errors import ConnavError
 from connav.transfer.keys import ServerKeys, parse_endpoint
 from connav.transfer.messages import MAX_MESSAGE_BYTES, ErrorReply, encode
-from connav.transfer.workers import Handler, _Done, _Job, _peek, _Pool, _Scheduler
+from connav.transfer.workers import Handler, _Done, _Job, _OneBlasThread, _peek, _Pool, _Scheduler
 
 LOG = logging.getLogger("connav.proxy")
 
@@ -35,6 +35,9 @@ DEFAULT_WORKERS = 2  # threads computing answers: this machine has 2 cores
 DEFAULT_QUEUE = 64  # requests waiting for a worker, all students together
 DEFAULT_PEER_QUEUE = 16  # of those, one student's at most: four greedy ones cannot fill it
 DEFAULT_PEER_IN_FLIGHT = 1  # one student's requests computed at once: its replies keep order
+# Waiting requests one worker takes at once (a handler with handle_many answers them
+# together: the proxy's object-map queries then share one read of the history's codes).
+DEFAULT_BATCH = 8
 # libzmq closes a connection that sends a larger frame without reading it (ZMQ_MAXMSGSIZE);
 # requests between MAX_MESSAGE_BYTES and this get an error reply naming their size.
 SOCKET_LIMIT_BYTES = 2 * MAX_MESSAGE_BYTES
@@ -70,13 +73,15 @@ def check_pool_options(
     queue_size: int = DEFAULT_QUEUE,
     peer_queue: int = DEFAULT_PEER_QUEUE,
     peer_in_flight: int = DEFAULT_PEER_IN_FLIGHT,
+    batch: int = DEFAULT_BATCH,
 ) -> None:
-    """Refuse a pool size or queue bound below 1, naming the option."""
+    """Refuse a pool size, queue bound or batch size below 1, naming the option."""
     for name, value in (
         ("--workers", workers),
         ("--queue", queue_size),
         ("peer_queue", peer_queue),
         ("peer_in_flight", peer_in_flight),
+        ("--batch", batch),
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConnavError(f"{name} must be an integer >= 1, got {value!r}")
@@ -117,12 +122,13 @@ class ProxyServer:
         queue_size: int = DEFAULT_QUEUE,
         peer_queue: int = DEFAULT_PEER_QUEUE,
         peer_in_flight: int = DEFAULT_PEER_IN_FLIGHT,
+        batch: int = DEFAULT_BATCH,
     ) -> None:
         if not (math.isfinite(deadline_s) and deadline_s > 0):
             raise ConnavError(f"--deadline-s must be > 0, got {deadline_s}")
         if not 0 < max_message_bytes <= SOCKET_LIMIT_BYTES:
             raise ConnavError(f"max_message_bytes must be in 1..{SOCKET_LIMIT_BYTES}")
-        check_pool_options(workers, queue_size, peer_queue, peer_in_flight)
+        check_pool_options(workers, queue_size, peer_queue, peer_in_flight, batch)
         self.handler = handler
         self.bind = parse_endpoint(bind, "--bind", bind=True)
         self.keys = keys
@@ -133,18 +139,41 @@ class ProxyServer:
         self.queue_size = queue_size
         self.peer_queue = peer_queue
         self.peer_in_flight = peer_in_flight
+        self.batch = batch
         self.stop_event = threading.Event()
         self.endpoint: str | None = None
         self.stats = ServerStats()
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._failure: BaseException | None = None
+        self._read = 0  # requests read from the socket (the socket thread's count)
+        self._one_blas = False  # this server holds numpy's BLAS on one thread
 
     # ------------------------------------------------------------------ running
     def serve(self, on_ready: Callable[[str], None] | None = None) -> None:
         """Bind, start the workers, call ``on_ready(endpoint)``, serve until
         :attr:`stop_event` is set, wind down (see ``docs/network.md``), close everything;
         returns then."""
+        direct = self._thread is None  # not through start(), which holds the BLAS setting
+        if direct:
+            self._hold_blas()
+        try:
+            self._serve(on_ready)
+        finally:
+            if direct:
+                self._release_blas()
+
+    def _hold_blas(self) -> None:
+        if self.workers > 1 and not self._one_blas:
+            _OneBlasThread.enter()
+            self._one_blas = True
+
+    def _release_blas(self) -> None:
+        if self._one_blas:
+            _OneBlasThread.exit()
+            self._one_blas = False
+
+    def _serve(self, on_ready: Callable[[str], None] | None) -> None:
         ctx: zmq.Context[Any] = zmq.Context()
         auth = None
         sock = None
@@ -181,6 +210,7 @@ class ProxyServer:
                 curve=self.keys is not None,
                 workers=self.workers,
                 queue=self.queue_size,
+                batch=self.batch,
             )
             self._ready.set()
             if on_ready is not None:
@@ -250,12 +280,14 @@ class ProxyServer:
                 self._failure = exc
                 self._ready.set()
 
+        self._hold_blas()
         self._thread = threading.Thread(target=run, name="connav-proxy-server", daemon=True)
         self._thread.start()
         if not self._ready.wait(timeout_s):
             self.stop()
             raise ConnavError(f"the proxy server did not bind {self.bind} in {timeout_s} s")
         if self._failure is not None:
+            self._release_blas()
             raise self._failure
         return self
 
@@ -266,6 +298,11 @@ class ProxyServer:
         t = self._thread
         if t is not None and t is not threading.current_thread():
             t.join(2 * self.deadline_s + 10.0 if timeout_s is None else timeout_s)
+            self._release_blas()
+
+    def waiting(self) -> int:
+        """Requests read and not yet answered (queued or being computed)."""
+        return self._read - self.stats.requests
 
     def __enter__(self) -> ProxyServer:
         return self.start()
@@ -277,6 +314,7 @@ class ProxyServer:
     def _admit(self, sock: zmq.Socket[Any], sched: _Scheduler, frames: list[bytes]) -> None:
         """A request just read: answered at once when it is refused, else queued."""
         t0 = time.perf_counter()
+        self._read += 1
         body = frames[1:]
         size = sum(len(f) for f in body)
         job = _Job(frames[0], body[0] if len(body) == 1 else b"", t0, size)
@@ -295,21 +333,28 @@ class ProxyServer:
             self._finish(sock, job, kind, rid, t0, "busy", b"", busy)
 
     def _dispatch(self, sock: zmq.Socket[Any], pool: _Pool, sched: _Scheduler) -> None:
-        """Hand waiting requests to idle workers, round-robin between students."""
+        """Hand waiting requests to idle workers, round-robin between students: to each, when
+        the handler answers batches, its share of what waits (at most ``batch``)."""
         while pool.idle > 0:
-            job = sched.take()
-            if job is None:
+            share = -(-sched.n_waiting // pool.idle) if pool.batches else 1
+            jobs: list[_Job] = []
+            while len(jobs) < min(max(share, 1), self.batch):
+                job = sched.take()
+                if job is None:
+                    break
+                waited_s = time.perf_counter() - job.t_read
+                if waited_s > self.deadline_s:  # it would be late whatever the answer: skip it
+                    sched.finished(job.peer)
+                    error = (
+                        f"the request waited {waited_s * 1000:.0f} ms for a worker, over the "
+                        f"proxy's deadline of {self.deadline_s * 1000:.0f} ms"
+                    )
+                    self._finish_job(sock, job, "late", error)
+                    continue
+                jobs.append(job)
+            if not jobs:
                 return
-            waited_s = time.perf_counter() - job.t_read
-            if waited_s > self.deadline_s:  # it would be late whatever the answer: skip it
-                sched.finished(job.peer)
-                error = (
-                    f"the request waited {waited_s * 1000:.0f} ms for a worker, over the "
-                    f"proxy's deadline of {self.deadline_s * 1000:.0f} ms"
-                )
-                self._finish_job(sock, job, "late", error)
-                continue
-            pool.submit(job)
+            pool.submit(jobs)
 
     def _answered(self, sock: zmq.Socket[Any], sched: _Scheduler, d: _Done) -> None:
         """A worker's result: classified (ok, error, late, internal) and sent."""

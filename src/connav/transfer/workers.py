@@ -18,12 +18,15 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import cbor2
+import threadpoolctl
 
 from connav.transfer.messages import KINDS
 
 
 class Handler(Protocol):
-    """What the server serves. ``handle`` may be called from several worker threads at once."""
+    """What the server serves. ``handle`` may be called from several worker threads at once.
+    A handler may also have ``handle_many(requests) -> replies`` (one reply per request, in
+    order), which a worker calls with a batch of waiting requests (see :class:`_Pool`)."""
 
     def handle(self, request: bytes) -> bytes: ...
 
@@ -66,6 +69,7 @@ class _Done:
     reply_rid: int
     t_done: float
     failure: tuple[str, str, str] | None  # repr, type name, traceback of a handler exception
+    frees_worker: bool = True  # the last result of its batch: the worker is idle again
 
 
 class _Scheduler:
@@ -152,15 +156,47 @@ class _Scheduler:
         return jobs
 
 
+class _OneBlasThread:
+    """numpy's BLAS on one thread while any server with several workers runs (counted, so
+    that the last to stop restores what was set before the first). The workers are the
+    parallelism: each worker's matrix product on two BLAS threads of its own has four threads
+    spinning on two cores (16 students: p99 ~50 ms against ~38 ms on one BLAS thread).
+    OpenBLAS's thread count is the process's, and threadpoolctl lets only one Python thread
+    (the first that set it, normally the main thread) change it: so the server calls this
+    from the thread that starts and stops it; from any other thread it changes nothing."""
+
+    _lock = threading.Lock()
+    _users = 0
+    _limits: threadpoolctl.ThreadpoolLimiter | None = None
+
+    @classmethod
+    def enter(cls) -> None:
+        with cls._lock:
+            if cls._users == 0:
+                cls._limits = threadpoolctl.threadpool_limits(1, user_api="blas")
+            cls._users += 1
+
+    @classmethod
+    def exit(cls) -> None:
+        with cls._lock:
+            cls._users -= 1
+            if cls._users == 0 and cls._limits is not None:
+                cls._limits.restore_original_limits()
+                cls._limits = None
+
+
 class _Pool:
-    """Worker threads that compute ``handler.handle``. Jobs go in through a queue; each result
-    comes back through another queue with one byte on a socket pair, which the socket thread
+    """Worker threads that compute ``handler.handle``. Batches of jobs go in through a queue;
+    a batch of several goes to ``handler.handle_many`` when the handler has it (a failure
+    there falls back to ``handle`` job by job, so that it is told apart); each result comes
+    back through another queue with one byte on a socket pair, which the socket thread
     polls beside its ROUTER (no busy polling, and no ZeroMQ socket outside the socket thread,
     so a worker stuck in the handler cannot block the context's termination)."""
 
     def __init__(self, handler: Handler, n: int) -> None:
         self.handler = handler
-        self.jobs: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
+        self.batches = callable(getattr(handler, "handle_many", None))  # worth batching
+        self.jobs: queue.SimpleQueue[list[_Job] | None] = queue.SimpleQueue()
         self.done: queue.SimpleQueue[_Done] = queue.SimpleQueue()
         self.wake_r, self._wake_w = socket.socketpair()
         self.wake_r.setblocking(False)
@@ -176,11 +212,14 @@ class _Pool:
         for t in self.threads:
             t.start()
 
-    def submit(self, job: _Job) -> None:
+    def submit(self, jobs: list[_Job]) -> None:
+        """Hand ``jobs`` (at least one) to one idle worker."""
         self.idle -= 1
-        self.running[id(job)] = job
-        job.t_start = time.perf_counter()
-        self.jobs.put(job)
+        t = time.perf_counter()
+        for job in jobs:
+            self.running[id(job)] = job
+            job.t_start = t
+        self.jobs.put(jobs)
 
     def results(self) -> list[_Done]:
         """The results in so far (the socket thread's call); their workers are idle again."""
@@ -197,34 +236,54 @@ class _Pool:
                 break
             if self.running.pop(id(d.job), None) is not None:  # else abandoned at stop
                 out.append(d)
-            self.idle += 1
+            self.idle += d.frees_worker
         return out
 
     def _run(self) -> None:
         while True:
-            job = self.jobs.get()
-            if job is None:
+            jobs = self.jobs.get()
+            if jobs is None:
                 return
-            kind, rid = _peek(job.body)
-            reply, reply_kind, reply_rid, failure = b"", "invalid", 0, None
-            try:
-                out = self.handler.handle(job.body)
-                if not isinstance(out, bytes):
-                    raise TypeError(f"the handler returned {type(out).__name__}, not bytes")
-                reply = out
-            except BaseException as exc:  # a handler bug must not stop a worker
-                failure = (repr(exc), type(exc).__name__, traceback.format_exc())
-            else:
-                reply_kind, reply_rid = _peek(reply)
-            self.done.put(
-                _Done(job, kind, rid, reply, reply_kind, reply_rid, time.perf_counter(), failure)
-            )
-            with self._wake_lock:
-                if not self._closed:
-                    try:
-                        self._wake_w.send(b"\0")
-                    except (BlockingIOError, OSError):
-                        pass  # a full pair wakes the loop already
+            replies = self._many(jobs) if len(jobs) > 1 else None
+            for i, job in enumerate(jobs):
+                kind, rid = _peek(job.body)
+                reply, reply_kind, reply_rid, failure = b"", "invalid", 0, None
+                try:
+                    out = self.handler.handle(job.body) if replies is None else replies[i]
+                    if not isinstance(out, bytes):
+                        raise TypeError(f"the handler returned {type(out).__name__}, not bytes")
+                    reply = out
+                except BaseException as exc:  # a handler bug must not stop a worker
+                    failure = (repr(exc), type(exc).__name__, traceback.format_exc())
+                else:
+                    reply_kind, reply_rid = _peek(reply)
+                last = i == len(jobs) - 1
+                done = _Done(
+                    job, kind, rid, reply, reply_kind, reply_rid, time.perf_counter(), failure, last
+                )
+                self.done.put(done)
+                self._wake()
+
+    def _wake(self) -> None:
+        """One byte on the socket pair: the socket thread has a result to send."""
+        with self._wake_lock:
+            if not self._closed:
+                try:
+                    self._wake_w.send(b"\0")
+                except (BlockingIOError, OSError):
+                    pass  # a full pair wakes the loop already
+
+    def _many(self, jobs: list[_Job]) -> list[bytes] | None:
+        """``handler.handle_many`` of the jobs' requests; None (answer them one by one) when
+        the handler has no such method or it fails."""
+        many = getattr(self.handler, "handle_many", None)
+        if many is None:
+            return None
+        try:
+            out = list(many([job.body for job in jobs]))
+        except Exception:
+            return None
+        return out if len(out) == len(jobs) else None
 
     def close(self, timeout_s: float) -> int:
         """Let every worker finish its job and end; join them within ``timeout_s`` in all;
