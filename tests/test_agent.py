@@ -62,8 +62,9 @@ def test_object_map_views(runner: EpisodeRunner) -> None:
 
 
 def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-untyped-def]
-    """With the runner's view-code cache (one torch thread, as a sweep's workers run) an
-    episode gives the record it gives without; run again, every view's code is a hit."""
+    """With the runner's view caches (renders by pose, codes by pixels; one torch thread, as
+    a sweep's workers run) an episode gives the record it gives without; run again, every
+    render and every view's code is a hit."""
     import torch
 
     before = torch.get_num_threads()
@@ -82,7 +83,11 @@ def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-unt
             return codes(images)
 
         cached.matcher.view_codes = counting  # type: ignore[method-assign]
+        renders = cached.sim.render_cache
+        assert renders is not None and renders.hits > 0  # the episode's own revisits
+        misses = renders.misses
         records.append(cached.run(target, "start", "wo_merge", 1, cfg).record())
+        assert renders.misses == misses  # the second run rendered nothing
     finally:
         torch.set_num_threads(before)
     for r in records:

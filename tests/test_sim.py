@@ -16,7 +16,7 @@ from connav.geometry import SE2
 from connav.world.navgrid import NavGrid
 from connav.world.render import Renderer
 from connav.world.scene import SceneObject
-from connav.world.sim import ACTIONS, IndoorSim, Observation
+from connav.world.sim import ACTIONS, IndoorSim, Observation, RenderCache
 
 STEP = 0.25  # RobotConfig.step_m
 
@@ -381,3 +381,29 @@ def test_the_true_pose_of_a_scaled_lossy_view_is_found(tiny: World) -> None:
     assert sim.true_pose_of_view(decode_image(ImageEncoding(75, 48, "webp").encode(now))) == turned
     noise = np.random.default_rng(0).integers(0, 256, size=(64, 64, 3), dtype=np.uint8)
     assert sim.true_pose_of_view(noise) is None
+
+
+def test_the_render_cache_gives_the_renders_of_the_same_pose() -> None:
+    """Same pose (bit for bit): the cached arrays, read-only, equal to a fresh render; a
+    depth-only render is another entry; at most ``max_views`` kept, least recent dropped."""
+    sim, plain = fresh_sim(), fresh_sim()
+    sim.render_cache = RenderCache(max_views=3)
+    start = SE2(1.0, 1.0, 0.3)
+    a = sim.reset(start)
+    b = plain.reset(start)
+    assert a.rgb is not None and b.rgb is not None
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth_m, b.depth_m, equal_nan=True)
+    assert not a.rgb.flags.writeable and not a.depth_m.flags.writeable
+    sim.step("turn_left")
+    assert sim.render_cache.hits == 0
+    again = sim.reset(start)
+    assert again.rgb is a.rgb  # the same arrays, not a render
+    assert sim.render_cache.hits == 1
+    depth = sim.step("turn_left", rgb=False, depth_stride=2)  # a pose seen, but not depth-only
+    assert depth.rgb is None and np.isnan(depth.depth_m[1, 1])
+    assert sim.render_cache.hits == 1
+    for yaw in (1.0, 1.5, 2.0):
+        sim.reset(SE2(1.0, 1.0, yaw))
+    misses = sim.render_cache.misses
+    sim.reset(start)  # dropped: the least recently used of more than 3
+    assert sim.render_cache.misses == misses + 1

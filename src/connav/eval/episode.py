@@ -38,7 +38,7 @@ from connav.transfer.network import RemoteTeacher, ZmqTransport
 from connav.transfer.proxy import StudentProxy
 from connav.transfer.transport import InProcessTransport, TeacherClient
 from connav.world.scene import Scene
-from connav.world.sim import IndoorSim
+from connav.world.sim import IndoorSim, RenderCache
 from connav.world.targets import target_images
 
 METHODS = ("wo_merge", "frontier", "proposed")
@@ -151,9 +151,9 @@ class EpisodeRunner:
         image_seed: int = 0,
         view_cache: bool = False,
     ):
-        """``view_cache``: students share the CNN's codes of identical views (a sweep's
-        episodes of one target retrace each other's first steps); exact with one torch
-        thread, as a sweep's workers run."""
+        """``view_cache``: students share the renders of identical poses and the CNN's codes
+        of identical views (a sweep's episodes of one target retrace each other's first
+        steps); exact with one torch thread, as a sweep's workers run."""
         self.scene = scene
         self.config = config or WorldConfig()
         self.sim = IndoorSim(scene, self.config)
@@ -166,6 +166,8 @@ class EpisodeRunner:
         self._episodes: dict[tuple[int, str, int], Episode] = {}
         # Per cell head: the CNN's codes of views already seen, by a hash of their pixels.
         self._view_codes: dict[str, dict[bytes, np.ndarray]] | None = {} if view_cache else None
+        if view_cache:
+            self.sim.render_cache = RenderCache()
 
     def matcher_for(self, head: str) -> CellMatcher:
         """The backbone with the shipped cell head ``head`` (one backbone for all heads)."""
@@ -252,6 +254,8 @@ class EpisodeRunner:
         self._episodes.clear()
         if self._view_codes is not None:
             self._view_codes.clear()
+        if self.sim.render_cache is not None:
+            self.sim.render_cache.clear()
 
     def target_code(self, target_id: int, head: str = DEFAULT_HEAD) -> np.ndarray:
         """The cell head's code of the target image (what a student would send a proxy)."""

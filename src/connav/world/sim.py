@@ -27,7 +27,10 @@ from __future__ import annotations
 
 import abc
 import math
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -77,6 +80,43 @@ class Simulator(abc.ABC):
         """The ideal detector: is ``target_id`` in view, within range, now?"""
 
 
+class RenderCache:
+    """Renders by exact pose, for episodes that retrace each other (a sweep's group: one start,
+    and the methods' and P^E's episodes share their first moves; ~70 % of a group's renders
+    repeat). Exact: a pose equal bit for bit renders the same pixels. The arrays are read-only
+    (shared by every episode that gets them); at most ``max_views`` are kept, the least
+    recently used dropped."""
+
+    def __init__(self, max_views: int = 1500) -> None:
+        self.max_views = max_views
+        self._views: OrderedDict[tuple[Any, ...], tuple[np.ndarray | None, np.ndarray]] = (
+            OrderedDict()
+        )
+        self.hits = 0
+        self.misses = 0
+
+    def get(
+        self, key: tuple[Any, ...], make: Callable[[], tuple[np.ndarray | None, np.ndarray]]
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        got = self._views.get(key)
+        if got is not None:
+            self._views.move_to_end(key)
+            self.hits += 1
+            return got
+        self.misses += 1
+        got = make()
+        for a in got:
+            if a is not None:
+                a.flags.writeable = False
+        self._views[key] = got
+        if len(self._views) > self.max_views:
+            self._views.popitem(last=False)
+        return got
+
+    def clear(self) -> None:
+        self._views.clear()
+
+
 class IndoorSim(Simulator):
     """The built-in backend over a :class:`Scene`: Embree camera, 0.1 m navigation grid."""
 
@@ -98,6 +138,7 @@ class IndoorSim(Simulator):
         self.keep_recent = 16
         self.recent_views: list[tuple[np.ndarray, SE2]] = []
         self._footprints: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.render_cache: RenderCache | None = None  # see RenderCache (a sweep sets one)
 
     # ------------------------------------------------------------------ ground truth
     def true_pose_world(self) -> SE2:
@@ -169,14 +210,27 @@ class IndoorSim(Simulator):
         return self._start_world.inverse() @ self.true_pose_world()
 
     def _observation(self, collided: bool, rgb: bool, depth_stride: int) -> Observation:
-        if not rgb:
-            depth = self.renderer.depth(self.true_pose_world(), self.config.camera, depth_stride)
-            return Observation(None, depth, self.pose_in_own_frame(), collided)
-        view = self.renderer.render(self.true_pose_world(), self.config.camera)
-        obs = Observation(view.rgb, view.depth_m, self.pose_in_own_frame(), collided)
-        self.recent_views.append((view.rgb, self.true_pose_world()))
-        del self.recent_views[: -self.keep_recent]
+        pose, cam = self.true_pose_world(), self.config.camera
+        if self.render_cache is None:
+            colour, depth = self._render(pose, rgb, depth_stride)
+        else:
+            key = (pose.x_m, pose.y_m, pose.yaw_rad, rgb, 1 if rgb else depth_stride, cam)
+            colour, depth = self.render_cache.get(
+                key, lambda: self._render(pose, rgb, depth_stride)
+            )
+        obs = Observation(colour, depth, self.pose_in_own_frame(), collided)
+        if colour is not None:
+            self.recent_views.append((colour, pose))
+            del self.recent_views[: -self.keep_recent]
         return obs
+
+    def _render(
+        self, pose: SE2, rgb: bool, depth_stride: int
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        if not rgb:
+            return None, self.renderer.depth(pose, self.config.camera, depth_stride)
+        view = self.renderer.render(pose, self.config.camera)
+        return view.rgb, view.depth_m
 
     def true_pose_of_view(self, rgb: np.ndarray) -> SE2 | None:
         """Ground truth for evaluation devices (the synthetic localiser): the true world pose
