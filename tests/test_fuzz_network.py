@@ -20,8 +20,11 @@ from hypothesis import strategies as st
 
 from conftest import tiny_proxy
 from connav.transfer.messages import (
+    KIND_VERSION,
     MAX_MESSAGE_BYTES,
     VERSION,
+    VERSIONS,
+    BidQuery,
     ErrorReply,
     LocalizeQuery,
     ObjectMapQuery,
@@ -46,10 +49,16 @@ def served(tiny) -> Iterator[dict[str, Any]]:  # type: ignore[no-untyped-def]
     proxy = tiny_proxy(tiny)  # a fixed answer: the same request always gets the same reply
     history, matcher = proxy.history, proxy.matcher
     code = matcher.target_code(history.rgb[3:4])[0]
+    view = encode_image(history.rgb[1])
     valid = [
         encode(ObjectMapQuery(11, code=code)),
-        encode(LocalizeQuery(12, encode_image(history.rgb[1]))),
+        encode(LocalizeQuery(12, view)),
+        encode(BidQuery(13, code, view)),
+        encode(ObjectMapQuery(14, code=code, form="peaks", k=4)),
+        encode(ObjectMapQuery(15, code=code, form="text", view=view)),
+        encode(ObjectMapQuery(16, code=code, form="dense")),
     ]
+    assert len(valid) == N_VALID
     ctx = zmq.Context()
     with ProxyServer(proxy, "tcp://127.0.0.1:0") as server:
         sock = ctx.socket(zmq.DEALER)
@@ -102,6 +111,8 @@ cbor_values = st.recursive(
     max_leaves=20,
 )
 FIELDS = ("v", "kind", "id", "code", "dim", "png", "map", "hyps", "novel", "error")
+FIELDS += ("form", "k", "view", "peak", "mass_near", "cells", "place", "text")  # version 2
+N_VALID = 6  # the valid queries of ``served``
 
 
 def _fields(valid: bytes) -> dict[str, Any]:
@@ -117,16 +128,20 @@ def test_random_bytes(served, data: bytes) -> None:  # type: ignore[no-untyped-d
 
 
 @settings(fuzz, max_examples=1000)
-@given(which=st.integers(0, 1), cut=st.floats(0.0, 1.0, exclude_max=True))
+@given(which=st.integers(0, N_VALID - 1), cut=st.floats(0.0, 1.0, exclude_max=True))
 def test_truncated_queries(served, which: int, cut: float) -> None:  # type: ignore[no-untyped-def]
     valid = served["valid"][which]
     assert_error_reply(served, valid[: int(cut * len(valid))])
 
 
 @fuzz
-@given(which=st.integers(0, 1), version=cbor_values.filter(lambda v: v != VERSION))
+@given(which=st.integers(0, N_VALID - 1), version=cbor_values)
 def test_wrong_versions(served, which: int, version: Any) -> None:  # type: ignore[no-untyped-def]
     d = _fields(served["valid"][which])
+    # A kind is read from its first version on (a version-2 field makes a query version 2).
+    first = 2 if "form" in d else KIND_VERSION[d["kind"]]
+    if type(version) is int and version in VERSIONS and version >= first:
+        return
     d["v"] = version
     out = assert_error_reply(served, cbor2.dumps(d))
     assert "version" in out.error
@@ -134,7 +149,7 @@ def test_wrong_versions(served, which: int, version: Any) -> None:  # type: igno
 
 @fuzz
 @given(
-    which=st.integers(0, 1),
+    which=st.integers(0, N_VALID - 1),
     key=st.sampled_from(FIELDS) | st.text(max_size=6),
     value=cbor_values,
     delete=st.booleans(),

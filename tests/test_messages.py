@@ -56,7 +56,8 @@ def _raw(**d: object) -> bytes:
     [
         (b"\xff\x00garbage", "not CBOR"),
         (cbor2.dumps([1, 2]), "must be a CBOR map"),
-        (_raw(v=2), "unsupported version 2"),
+        (_raw(v=3), r"unsupported version 3 \(this side speaks 1 and 2\)"),
+        (_raw(v=1.0), "unsupported version 1.0"),
         (_raw(v=True), "unsupported version"),
         (_raw(kind="dump_history"), "unknown kind 'dump_history'"),
         (_raw(id=-1), "'id' must be an integer"),
@@ -89,7 +90,8 @@ def test_random_bytes_only_ever_raise_message_error(data: bytes) -> None:
 @settings(max_examples=300, deadline=None)
 @given(
     st.dictionaries(
-        st.sampled_from(["v", "id", "kind", "png", "code", "dim", "hyps", "novel", "map", "error"]),
+        st.sampled_from(["v", "id", "kind", "png", "code", "dim", "hyps", "novel", "map", "error",
+                         "form", "k", "view", "peak", "mass_near", "cells", "place", "text"]),
         st.one_of(st.integers(-5, 5), st.binary(max_size=8), st.text(max_size=8), st.none(),
                   st.lists(st.floats(allow_nan=True), max_size=5), st.booleans()),
     )

@@ -7,7 +7,11 @@ history folder in ``.connav/`` — and then answers (:class:`MapAnswers`):
 
 * **object map**: a target code (or image) → the query-based object map over the teacher's
   history, in the teacher's frame, sparsified (top ``top_k`` cells with p ≥ 0.5);
-* **localize**: a student view image → the localiser's hypotheses, or ``novel``.
+* **localize**: a student view image → the localiser's hypotheses, or ``novel``;
+* **bid**: a target code (and a view) → how good the map is (:meth:`StudentProxy.bid`);
+* the object map in other **forms** (:meth:`StudentProxy.object_map`): ``dense`` (every
+  cell computed), ``peaks`` (the ``k`` best separated peaks, ``connav.mapping.peaks``) or
+  ``text`` (the two best peaks in words from the student's view, :meth:`StudentProxy.describe`).
 
 :meth:`StudentProxy.handle` takes request bytes and always returns reply bytes (an ``error``
 reply for anything malformed); replies never carry the history's images or embeddings.
@@ -30,7 +34,7 @@ from connav.data.history import History
 from connav.errors import ConnavError
 from connav.fileio import atomic_write_many
 from connav.geometry import GridSpec
-from connav.mapping.codec import SparseMap, sparsify
+from connav.mapping.codec import MAX_SENT, SparseMap, sparsify
 from connav.mapping.object_map import (
     TEACHER_MAP_CONFIG,
     ObjectMap,
@@ -38,10 +42,17 @@ from connav.mapping.object_map import (
     StackedViews,
     ViewGeometry,
 )
+from connav.mapping.peaks import find_peaks, peak_table
+from connav.mapping.summary import summarize
 from connav.perception.cellhead import CellMatcher
+from connav.transfer import verbal
 from connav.transfer.images import MAX_IMAGE_SIDE_PX, ImageError, decode_image, encode_image
 from connav.transfer.localizers import LocalizeResult
 from connav.transfer.messages import (
+    MAP_FORMS,
+    MAX_PEAKS,
+    BidQuery,
+    BidReply,
     ErrorReply,
     LocalizeQuery,
     LocalizeReply,
@@ -49,6 +60,7 @@ from connav.transfer.messages import (
     MessageError,
     ObjectMapQuery,
     ObjectMapReply,
+    TextReply,
     decode,
     encode,
 )
@@ -63,6 +75,12 @@ __all__ = [
     "decode_image",
     "encode_image",
 ]
+
+
+PEAK_SEPARATION_M = 1.0  # forms peaks and text: the peaks are at least this far apart
+TEXT_PEAKS = 2  # form text: the best and the second guess
+BID_NEAR_M = 1.0  # a bid's mass_near: the share within this of the best cell
+_ABOVE_ZERO = float(np.nextafter(np.float32(0.0), np.float32(1.0)))  # form dense: p > 0
 
 
 class Localizer(Protocol):
@@ -197,8 +215,56 @@ class StudentProxy:
         return codes
 
     # ------------------------------------------------------------------ queries
-    def object_map(self, target_code: np.ndarray) -> SparseMap:
-        return self.answers.query(self._unit_code(target_code))
+    def object_map(
+        self, target_code: np.ndarray, form: str = "sparse", k: int | None = None
+    ) -> SparseMap:
+        """The target's object map as the student asked for it: ``sparse`` (the top
+        ``top_k`` cells with p ≥ 0.5), ``dense`` (every cell with p > 0, at most
+        ``codec.MAX_SENT``, the best kept) or ``peaks`` (the ``k`` best peaks at least
+        :data:`PEAK_SEPARATION_M` apart, p ≥ 0.5). The ``text`` form is :meth:`describe`."""
+        unit = self._unit_code(target_code)
+        if form == "sparse":
+            return self.answers.query(unit)
+        if form not in MAP_FORMS or form == "text":
+            raise MessageError(f"object-map form {form!r} is not a map (sparse, dense, peaks)")
+        prob = self.answers.probabilities(unit[None])[0]
+        grid = self.grid
+        if form == "dense":
+            return sparsify(prob, grid, min(grid.rows * grid.cols, MAX_SENT), _ABOVE_ZERO)
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_PEAKS:
+            raise MessageError(f"the form 'peaks' needs k in 1..{MAX_PEAKS}, got {k!r}")
+        cells = np.sort(find_peaks(prob, grid, k, PEAK_SEPARATION_M))
+        return SparseMap(grid, cells, np.clip(prob.ravel()[cells], 0.0, 1.0))
+
+    def bid(
+        self, target_code: np.ndarray, image: np.ndarray | None = None, request_id: int = 0
+    ) -> BidReply:
+        """How good this teacher's map of the target is (``connav.mapping.summary``), and,
+        for a view ``image``, the score of the localiser's best hypothesis (None without a
+        view or a localiser, or when the view is novel)."""
+        prob = self.answers.probabilities(self._unit_code(target_code)[None])[0]
+        s = summarize(prob, self.grid, 0.5, BID_NEAR_M)
+        place = None
+        if image is not None and self.localizer is not None:
+            res = self.localizer.localize(image)
+            place = None if res.novel else float(res.hypotheses[0].score)
+        return BidReply(request_id, s.peak, s.mass_near, s.cells, place)
+
+    def describe(self, target_code: np.ndarray, view: np.ndarray) -> str:
+        """The target's two best peaks in words, from the student's ``view`` (its pose in the
+        teacher frame: the localiser's best hypothesis), ``connav.transfer.verbal``: "I have
+        not seen the target." when no cell reaches p 0.5 (the view is then not localised),
+        "I do not recognise the view you sent." when it is novel or there is no localiser."""
+        prob = self.answers.probabilities(self._unit_code(target_code)[None])[0]
+        cells = find_peaks(prob, self.grid, TEXT_PEAKS, PEAK_SEPARATION_M)
+        if not len(cells):
+            return verbal.NOT_SEEN
+        if self.localizer is None:
+            return verbal.NOT_RECOGNISED
+        res = self.localizer.localize(view)
+        if res.novel:
+            return verbal.NOT_RECOGNISED
+        return verbal.describe(peak_table(prob, self.grid, cells), res.hypotheses[0].pose)
 
     def _unit_code(self, target_code: np.ndarray) -> np.ndarray:
         """A target code checked against the head and scaled to unit length."""
@@ -226,13 +292,22 @@ class StudentProxy:
                 # A target photo comes from any camera: only its size is checked, not its
                 # shape against this history's camera (as a view's is).
                 code = self.matcher.target_code(decode_image(msg.image or b""))[0]
-            return ObjectMapReply(msg.request_id, self.object_map(code))
+            if msg.form == "text":
+                view = decode_image(msg.view or b"", self.camera_aspect)
+                return TextReply(msg.request_id, self.describe(code, view))
+            return ObjectMapReply(
+                msg.request_id, self.object_map(code, msg.form or "sparse", msg.k)
+            )
         if isinstance(msg, LocalizeQuery):
             res = self.localize(decode_image(msg.image, self.camera_aspect))
             hyps = tuple((*h.pose.as_tuple(), h.score) for h in res.hypotheses)
             return LocalizeReply(msg.request_id, hyps)
+        if isinstance(msg, BidQuery):
+            seen = None if msg.image is None else decode_image(msg.image, self.camera_aspect)
+            return self.bid(msg.code, seen, msg.request_id)
         return ErrorReply(
-            msg.request_id, "the proxy answers only object_map_query and localize_query"
+            msg.request_id,
+            "the proxy answers only object_map_query, localize_query and bid_query",
         )
 
     def handle(self, request: bytes) -> bytes:

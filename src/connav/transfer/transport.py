@@ -15,15 +15,21 @@ import numpy as np
 from connav.mapping.codec import SparseMap
 from connav.transfer.images import ImageEncoding
 from connav.transfer.messages import (
+    MAP_FORMS,
+    BidQuery,
+    BidReply,
     LocalizeQuery,
     LocalizeReply,
     MessageError,
     ObjectMapQuery,
     ObjectMapReply,
+    TextReply,
     decode,
     encode,
 )
 from connav.transfer.proxy import StudentProxy
+
+DEFAULT_PEAKS = 8  # object_map(form="peaks") without k
 
 
 class Transport(Protocol):
@@ -54,7 +60,7 @@ class TeacherClient:
         self._next_id = 1
         self.errors: list[str] = []
 
-    def _ask(self, msg: ObjectMapQuery | LocalizeQuery) -> object | None:
+    def _ask(self, msg: ObjectMapQuery | LocalizeQuery | BidQuery) -> object | None:
         reply = self.transport.request(encode(msg))
         if reply is None:
             why = getattr(self.transport, "error", None)  # a network transport says why
@@ -75,13 +81,59 @@ class TeacherClient:
         self._next_id += 1
         return rid
 
-    def object_map(self, target_code: np.ndarray) -> SparseMap | None:
-        out = self._ask(ObjectMapQuery(self._rid(), code=np.asarray(target_code)))
+    def object_map(
+        self, target_code: np.ndarray, form: str = "sparse", k: int | None = None
+    ) -> SparseMap | None:
+        """The teacher's map of the target: ``sparse`` (the default, a version-1 query),
+        ``dense`` or ``peaks`` (``k`` of them, default :data:`DEFAULT_PEAKS`); the ``text``
+        form is :meth:`describe`."""
+        if form not in MAP_FORMS or form == "text":
+            raise ValueError(f"object_map takes the forms sparse, dense, peaks, not {form!r}")
+        if k is not None and form != "peaks":
+            raise ValueError(f"k goes only with the form 'peaks', not {form!r}")
+        code = np.asarray(target_code)
+        if form == "sparse":
+            query = ObjectMapQuery(self._rid(), code=code)
+        else:
+            peaks = (DEFAULT_PEAKS if k is None else k) if form == "peaks" else None
+            query = ObjectMapQuery(self._rid(), code=code, form=form, k=peaks)
+        out = self._ask(query)
         if isinstance(out, ObjectMapReply):
             return out.map
-        if out is not None:
-            self.errors.append(f"object-map query refused: {getattr(out, 'error', out)}")
+        self._refused("object-map", out)
         return None
+
+    def bid(
+        self,
+        target_code: np.ndarray,
+        image: np.ndarray | None = None,
+        encoding: ImageEncoding | None = None,
+    ) -> BidReply | None:
+        """The teacher's bid for the target (and, with the student's view ``image``, how sure
+        it is of the place); the view is sent in ``encoding`` (default: JPEG quality 90)."""
+        data = None if image is None else (encoding or ImageEncoding()).encode(image)
+        out = self._ask(BidQuery(self._rid(), np.asarray(target_code), data))
+        if isinstance(out, BidReply):
+            return out
+        self._refused("bid", out)
+        return None
+
+    def describe(
+        self, target_code: np.ndarray, view_rgb: np.ndarray, encoding: ImageEncoding | None = None
+    ) -> str | None:
+        """The teacher's answer in words, from the student's view ``view_rgb`` (sent in
+        ``encoding``, default JPEG quality 90); read it with ``connav.transfer.verbal.parse``."""
+        data = (encoding or ImageEncoding()).encode(view_rgb)
+        query = ObjectMapQuery(self._rid(), code=np.asarray(target_code), form="text", view=data)
+        out = self._ask(query)
+        if isinstance(out, TextReply):
+            return out.text
+        self._refused("text", out)
+        return None
+
+    def _refused(self, what: str, out: object | None) -> None:
+        if out is not None:
+            self.errors.append(f"{what} query refused: {getattr(out, 'error', out)}")
 
     def localize(
         self, view_rgb: np.ndarray, encoding: ImageEncoding | None = None
@@ -92,8 +144,7 @@ class TeacherClient:
         out = self._ask(LocalizeQuery(self._rid(), data))
         if isinstance(out, LocalizeReply):
             return out
-        if out is not None:
-            self.errors.append(f"localize query refused: {getattr(out, 'error', out)}")
+        self._refused("localize", out)
         return None
 
     @property
