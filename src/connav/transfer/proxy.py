@@ -222,16 +222,18 @@ class StudentProxy:
         ``top_k`` cells with p ≥ 0.5), ``dense`` (every cell with p > 0, at most
         ``codec.MAX_SENT``, the best kept) or ``peaks`` (the ``k`` best peaks at least
         :data:`PEAK_SEPARATION_M` apart, p ≥ 0.5). The ``text`` form is :meth:`describe`."""
+        if form not in MAP_FORMS or form == "text":
+            raise MessageError(f"object-map form {form!r} is not a map (sparse, dense, peaks)")
+        if k is not None and form != "peaks":
+            raise MessageError(f"k goes only with the form 'peaks', not {form!r}")
         unit = self._unit_code(target_code)
         if form == "sparse":
             return self.answers.query(unit)
-        if form not in MAP_FORMS or form == "text":
-            raise MessageError(f"object-map form {form!r} is not a map (sparse, dense, peaks)")
         prob = self.answers.probabilities(unit[None])[0]
         grid = self.grid
         if form == "dense":
             return sparsify(prob, grid, min(grid.rows * grid.cols, MAX_SENT), _ABOVE_ZERO)
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_PEAKS:
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 1 <= k <= MAX_PEAKS:
             raise MessageError(f"the form 'peaks' needs k in 1..{MAX_PEAKS}, got {k!r}")
         cells = np.sort(find_peaks(prob, grid, k, PEAK_SEPARATION_M))
         return SparseMap(grid, cells, np.clip(prob.ravel()[cells], 0.0, 1.0))
