@@ -1,4 +1,4 @@
-"""The student proxy: a plug-in on the teacher that reads its history and answers two queries.
+"""The student proxy: a plug-in on the teacher that reads its history and answers queries.
 
 ``StudentProxy(history, matcher, localizer)`` structures the history once — the cell head's
 codes of every view (keyed by the head and the image files' hashes) and what each view

@@ -162,7 +162,7 @@ def _unit_scale(unit: str) -> float:
     return _UNITS[unit]
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Token:
     kind: str  # "dist", "dir", "prob", "end", "word"
     text: str
