@@ -607,3 +607,19 @@ def test_the_text_form_end_to_end(proxy) -> None:  # type: ignore[no-untyped-def
     bad = decode(proxy.handle(encode(ObjectMapQuery(5, code=code, form="text", view=b"no"))))
     assert isinstance(bad, ErrorReply) and "not a PNG/JPEG/WebP image" in bad.error
     assert encode_image(proxy.history.rgb[1])  # the client's default encoding decodes there
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="StudentProxy.handle_many batches every object-map query that carries a code as "
+    "the sparse form; it must batch only those without a form (or form 'sparse')",
+)
+def test_a_batch_answers_each_form_as_one_request_does(proxy) -> None:  # type: ignore[no-untyped-def]
+    code = _code(proxy)
+    requests = [
+        encode(ObjectMapQuery(1, code=code)),
+        encode(ObjectMapQuery(2, code=code, form="peaks", k=2)),
+        encode(ObjectMapQuery(3, code=code, form="dense")),
+        encode(ObjectMapQuery(4, code=code, form="text", view=encode_image(proxy.history.rgb[1]))),
+    ]
+    assert proxy.handle_many(requests) == [proxy.handle(r) for r in requests]
