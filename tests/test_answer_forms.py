@@ -609,12 +609,8 @@ def test_the_text_form_end_to_end(proxy) -> None:  # type: ignore[no-untyped-def
     assert encode_image(proxy.history.rgb[1])  # the client's default encoding decodes there
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="StudentProxy.handle_many batches every object-map query that carries a code as "
-    "the sparse form; it must batch only those without a form (or form 'sparse')",
-)
 def test_a_batch_answers_each_form_as_one_request_does(proxy) -> None:  # type: ignore[no-untyped-def]
+    """Only the sparse queries are answered together: every other form as alone."""
     code = _code(proxy)
     requests = [
         encode(ObjectMapQuery(1, code=code)),

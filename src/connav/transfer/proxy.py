@@ -326,15 +326,20 @@ class StudentProxy:
 
     def handle_many(self, requests: list[bytes]) -> list[bytes]:
         """:meth:`handle` of each request, in order, with the object-map queries that carry a
-        code answered together: one matrix product for all of them reads the history's
-        codes once (a served proxy's workers take waiting requests in batches). Their maps
-        equal :meth:`handle`'s to float rounding; a batch of one is :meth:`handle` exactly."""
+        code and ask for the sparse form answered together: one matrix product for all of
+        them reads the history's codes once (a served proxy's workers take waiting requests
+        in batches). Their maps equal :meth:`handle`'s to float rounding; a batch of one is
+        :meth:`handle` exactly; every other request is answered as :meth:`handle` does."""
         replies: list[bytes] = [b""] * len(requests)
         batch: list[tuple[int, int, np.ndarray]] = []  # position, request id, unit code
         for i, request in enumerate(requests):
             try:
                 msg = decode(request)
-                if isinstance(msg, ObjectMapQuery) and msg.code is not None:
+                if (
+                    isinstance(msg, ObjectMapQuery)
+                    and msg.code is not None
+                    and msg.form in (None, "sparse")
+                ):
                     batch.append((i, msg.request_id, self._unit_code(msg.code)))
                     continue
             except (MessageError, ImageError):
