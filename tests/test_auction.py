@@ -1,0 +1,99 @@
+"""The auction among several teachers: the rule on hand-made bids, a silent teacher losing
+without stalling, and real proxies bidding through the in-process transport."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import tiny_proxy
+from connav.transfer.auction import rank_bids, run_auction
+from connav.transfer.messages import BidReply, ErrorReply, decode, encode
+from connav.transfer.transport import InProcessTransport, TeacherClient
+
+
+def bid(peak: float, mass: float, cells: int, place: float | None) -> BidReply:
+    return BidReply(0, peak, mass, cells, place)
+
+
+def test_the_rule_by_hand() -> None:
+    bids = [
+        bid(0.99, 0.9, 40, None),  # 0: a strong map, but it does not know the view
+        bid(0.80, 0.5, 30, 0.4),  # 1: knows the view
+        None,  # 2: no bid
+        bid(0.80, 0.7, 12, 0.2),  # 3: as peaked as 1 is high, more peaked: before 1
+        bid(0.0, 0.0, 0, 0.9),  # 4: has not seen the target: cannot win
+        bid(0.95, 0.2, 50, 0.1),  # 5: knows the view, the highest peak of those that do
+    ]
+    assert rank_bids(bids) == (5, 3, 1, 0)
+    assert rank_bids([None, bid(0.0, 0.0, 0, None)]) == ()
+    # Ties to the last: the earlier teacher.
+    assert rank_bids([bid(0.7, 0.5, 3, 0.3), bid(0.7, 0.5, 3, 0.3)]) == (0, 1)
+
+
+class FixedTransport:
+    """Answers every request with ``reply`` (a message whose id is replaced by the
+    request's; None: no reply) after ``delay_s`` (cut short by :attr:`release`); counts
+    bytes."""
+
+    def __init__(self, reply: BidReply | ErrorReply | None, delay_s: float = 0.0) -> None:
+        self.reply = reply
+        self.delay_s = delay_s
+        self.bytes_up = 0
+        self.bytes_down = 0
+        self.release = threading.Event()
+
+    def request(self, data: bytes) -> bytes | None:
+        self.bytes_up += len(data)
+        if self.delay_s:
+            self.release.wait(self.delay_s)
+        if self.reply is None:
+            return None
+        out = encode(dataclasses.replace(self.reply, request_id=decode(data).request_id))
+        self.bytes_down += len(out)
+        return out
+
+
+def test_a_silent_teacher_loses_without_stalling_the_auction() -> None:
+    code = np.ones(8, np.float32)
+    good = BidReply(0, 0.9, 0.8, 10, 0.5)
+    better = BidReply(0, 0.95, 0.8, 10, 0.5)
+    silent = FixedTransport(better, delay_s=30.0)  # would win, but answers too late
+    teachers = [
+        TeacherClient(FixedTransport(good)),
+        TeacherClient(silent),
+        TeacherClient(FixedTransport(None)),  # gone: no reply
+        TeacherClient(FixedTransport(ErrorReply(0, "no"))),  # refuses
+    ]
+    t0 = time.monotonic()
+    result = run_auction(teachers, code, deadline_s=0.3)
+    took = time.monotonic() - t0
+    silent.release.set()  # let its thread end
+    assert took < 2.0  # the deadline, not the silent teacher's 30 s
+    assert result.winner == 0 and result.ranking == (0,)
+    assert result.bids[1] is None and result.bids[2] is None and result.bids[3] is None
+    assert teachers[0].transport.bytes_up > 0  # the bid's bytes are counted
+    assert teachers[3].errors  # the refusal is recorded
+    with pytest.raises(ValueError, match="deadline"):
+        run_auction(teachers, code, deadline_s=0.0)
+
+
+def test_real_proxies_bid_and_the_one_that_saw_the_target_wins(tiny) -> None:  # type: ignore[no-untyped-def]
+    """Two teachers over the same tiny history, one of them answering for a history that is
+    elsewhere (its localiser knows no view): the one that recognises the view wins."""
+    here = tiny_proxy(tiny)
+    elsewhere = tiny_proxy(tiny)
+    elsewhere.localizer.true_view_in_teacher = lambda _img: None  # never there: novel
+    code = here.matcher.target_code(here.history.rgb[3:4])[0]
+    view = here.history.rgb[1]
+    clients = [TeacherClient(InProcessTransport(p)) for p in (elsewhere, here)]
+    result = run_auction(clients, code, view)
+    a, b = result.bids
+    assert a is not None and b is not None
+    assert a.place is None and b.place is not None
+    assert a.peak == b.peak and a.cells == b.cells > 0  # the same history: the same map
+    assert result.winner == 1 and result.ranking == (1, 0)
