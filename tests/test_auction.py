@@ -97,3 +97,43 @@ def test_real_proxies_bid_and_the_one_that_saw_the_target_wins(tiny) -> None:  #
     assert a.place is None and b.place is not None
     assert a.peak == b.peak and a.cells == b.cells > 0  # the same history: the same map
     assert result.winner == 1 and result.ranking == (1, 0)
+
+
+def test_several_teachers_in_an_episode(house) -> None:  # type: ignore[no-untyped-def]
+    """``TransferConfig(teachers=3)``: the episode's own teacher and two of other targets
+    (same scenario and seed, shuffled); the auction's choice and the bids' bytes in the
+    record; the same record twice; one teacher keeps the columns of before."""
+    from connav.agent import AgentConfig
+    from connav.errors import ConnavError
+    from connav.eval.episode import EpisodeRunner, TransferConfig
+
+    runner = EpisodeRunner(house.scene, house.config)
+    target = house.scene.targets[2].id
+    ep = runner.episode(target, "start_goal", 0)
+    eps, own = runner.teacher_episodes(ep, 3)
+    assert eps[own] is ep and len({e.target_id for e in eps}) == 3
+    assert {(e.scenario, e.seed) for e in eps} == {("start_goal", 0)}
+    again, own2 = runner.teacher_episodes(ep, 3)
+    assert [e.target_id for e in again] == [e.target_id for e in eps] and own2 == own
+    agent = AgentConfig(max_steps=30)
+    one = runner.run(
+        target, "start_goal", "proposed", 0, agent=agent, transfer=TransferConfig()
+    ).record()
+    assert "teachers" not in one
+    records = []
+    for choice in ("auction", "auction", "random", "random"):
+        tcfg = TransferConfig(teachers=3, choice=choice)
+        r = runner.run(target, "start_goal", "proposed", 0, agent=agent, transfer=tcfg).record()
+        r.pop("wall_s")
+        records.append(r)
+        assert r["teachers"] == 3 and r["teacher_choice"] == choice
+        assert r["chosen_own"] in (True, False, None)
+        assert r["bytes_up"] > 0
+    assert records[0] == records[1] and records[2] == records[3]
+    # The auction's bids are paid on top of what the chosen teacher is asked.
+    if records[0]["chosen_own"]:
+        assert records[0]["bytes_up"] > one["bytes_up"]
+    with pytest.raises(ConnavError, match="teachers must be in 1..16"):
+        TransferConfig(teachers=0)
+    with pytest.raises(ConnavError, match="unknown teacher choice 'best'"):
+        TransferConfig(choice="best")

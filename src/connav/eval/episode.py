@@ -27,6 +27,7 @@ from connav.mapping.ros_maps import probability_to_ros, ros_map_files
 from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
 from connav.perception.cellhead import DEFAULT_HEAD, CellMatcher, load_cell_head
 from connav.search_student import SearchStudent
+from connav.transfer.auction import run_auction
 from connav.transfer.localizers import (
     ANCHORS,
     LearnedLocalizer,
@@ -38,11 +39,13 @@ from connav.transfer.network import RemoteTeacher, ZmqTransport
 from connav.transfer.proxy import StudentProxy
 from connav.transfer.transport import InProcessTransport, TeacherClient
 from connav.world.scene import Scene
-from connav.world.sim import IndoorSim, RenderCache
+from connav.world.sim import IndoorSim, Observation, RenderCache
 from connav.world.targets import target_images
 
 METHODS = ("wo_merge", "frontier", "proposed")
 LOCALIZERS = ("synthetic", "learned")
+TEACHER_CHOICES = ("auction", "random")
+MAX_TEACHERS = 16
 
 
 @dataclass(frozen=True)
@@ -58,8 +61,24 @@ class TransferConfig:
     teacher_camera_px: int = 224
     top_k: int = 256
     hypotheses: int = 5
+    # Several teachers: the episode's own and ``teachers - 1`` others whose histories are
+    # elsewhere in the house (the drives of other targets' episodes); the student takes one by
+    # ``choice``: "auction" (bids, connav.transfer.auction) or "random".
+    teachers: int = 1
+    choice: str = "auction"
+    auction_deadline_s: float = 2.0
 
     def __post_init__(self) -> None:
+        if isinstance(self.teachers, bool) or not isinstance(self.teachers, int):
+            raise ConnavError(f"teachers must be an integer, got {self.teachers!r}")
+        if not 1 <= self.teachers <= MAX_TEACHERS:
+            raise ConnavError(f"teachers must be in 1..{MAX_TEACHERS}, got {self.teachers}")
+        if self.choice not in TEACHER_CHOICES:
+            raise ConnavError(
+                f"unknown teacher choice {self.choice!r} (known: {', '.join(TEACHER_CHOICES)})"
+            )
+        if not (self.auction_deadline_s > 0 and np.isfinite(self.auction_deadline_s)):
+            raise ConnavError(f"auction_deadline_s must be > 0, got {self.auction_deadline_s}")
         if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int):
             raise ConnavError(f"hypotheses must be an integer >= 1, got {self.hypotheses!r}")
         if self.hypotheses < 1:
@@ -102,6 +121,11 @@ class EpisodeOutcome:
     # centre come to the target's footprint.
     entered_goal: bool = False
     nearest_target_m: float | None = None
+    # Several teachers (TransferConfig.teachers > 1): how many, how the student chose, and
+    # whether it took the episode's own teacher (None: no teacher was taken).
+    teachers: int = 1
+    teacher_choice: str | None = None
+    chosen_own: bool | None = None
 
     def record(self) -> dict[str, Any]:
         rec: dict[str, Any] = {
@@ -134,6 +158,10 @@ class EpisodeOutcome:
                 "subgoals_repeated": self.trace.repeated_subgoals,
             }
         )
+        if self.teachers > 1:  # only then: the rows of one teacher keep their columns
+            rec["teachers"] = self.teachers
+            rec["teacher_choice"] = self.teacher_choice
+            rec["chosen_own"] = self.chosen_own
         if self.teacher is not None:  # only then: in-process rows keep their columns
             errors = self.trace.transfer_errors
             rec["teacher"] = self.teacher
@@ -293,24 +321,34 @@ class EpisodeRunner:
         episode = self.episode(target_id, scenario, seed, student_start)
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
         rng = np.random.default_rng([seed, target_id, 7])
-        client = None
         remote: ZmqTransport | None = None
         tcfg = transfer or TransferConfig()
+        clients: list[TeacherClient] = []
+        drives: list[np.ndarray] = []  # each teacher's drive (world frame), its map's frame
+        own = 0  # the episode's own teacher among them
         if method == "proposed":
             if teacher is None:
-                client = TeacherClient(
-                    InProcessTransport(self.configured_proxy(episode, tcfg, acfg.cell_head))
-                )
+                eps, own = self.teacher_episodes(episode, tcfg.teachers)
+                for ep in eps:
+                    proxy = self.configured_proxy(ep, tcfg, acfg.cell_head)
+                    clients.append(TeacherClient(InProcessTransport(proxy)))
+                    drives.append(ep.teacher_path)
             else:
                 remote = teacher.connect()
-                client = TeacherClient(remote)
+                clients, drives = [TeacherClient(remote)], [episode.teacher_path]
             # The teacher's side (recording, structuring its history) is done before the
             # student sets out and shared by every episode on it: not the episode's time.
             t0 = time.perf_counter()
+        code = self.target_code(target_id, acfg.cell_head)
+        first = self.sim.reset(episode.student_start)
+        chosen: int | None = 0 if clients else None
+        if len(clients) > 1:
+            chosen = self._choose_teacher(clients, tcfg, code, first, acfg, [seed, target_id])
+        client = None if chosen is None else clients[chosen]
         cls = SearchStudent if acfg.student == "search" else Student
         student = cls(
             self.sim,
-            self.target_code(target_id, acfg.cell_head),
+            code,
             self.matcher_for(acfg.cell_head),
             acfg,
             self.config,
@@ -318,7 +356,6 @@ class EpisodeRunner:
             client,
             None if self._view_codes is None else self._view_codes.setdefault(acfg.cell_head, {}),
         )
-        first = self.sim.reset(episode.student_start)
         try:
             trace = student.run(target_id, first)
         finally:
@@ -335,8 +372,9 @@ class EpisodeRunner:
         centre = self.scene.object(target_id).centre[:2]
         t_err = m_err = f_err = None
         if student.teacher_map is not None and len(student.teacher_map.indices):
+            assert chosen is not None
             best = _best_xy(student.teacher_map.dense(), student.teacher_map.grid)
-            t_err = float(np.hypot(*(SE2(*episode.teacher_path[0]).apply(best) - centre)))
+            t_err = float(np.hypot(*(SE2(*drives[chosen][0]).apply(best) - centre)))
         if student.teacher_aligned:
             merged = np.maximum.reduce(student.teacher_aligned)
             if merged.max() > 0:
@@ -357,8 +395,8 @@ class EpisodeRunner:
             tcfg.p_error if method == "proposed" and tcfg.localizer == "synthetic" else None,
             tcfg.localizer if method == "proposed" else None,
             tcfg.anchor if method == "proposed" and tcfg.localizer == "synthetic" else None,
-            client.bytes_up if client else 0,
-            client.bytes_down if client else 0,
+            sum(c.bytes_up for c in clients),  # every teacher's: the bids count too
+            sum(c.bytes_down for c in clients),
             t_err,
             m_err,
             f_err,
@@ -366,7 +404,47 @@ class EpisodeRunner:
             acfg.student,
             entered,
             nearest,
+            len(clients) if clients else 1,
+            tcfg.choice if len(clients) > 1 else None,
+            None if chosen is None or len(clients) < 2 else chosen == own,
         )
+
+    def teacher_episodes(self, episode: Episode, n: int) -> tuple[list[Episode], int]:
+        """The episodes whose teachers a student with ``n`` teachers may ask, and where its
+        own is among them: its own and ``n - 1`` others of the same scenario and seed whose
+        targets are other targets of the scene (so their drives are elsewhere in the house),
+        drawn from the episode's seed and target; in a shuffled order, so that no rule
+        favours the own teacher by its place in the list."""
+        if n == 1:
+            return [episode], 0
+        rng = np.random.default_rng([episode.seed, episode.target_id, 13])
+        others = [o.id for o in self.scene.targets if o.id != episode.target_id]
+        if len(others) < n - 1:
+            raise ConnavError(
+                f"{n} teachers need {n} targets in the scene, it has {len(others) + 1}"
+            )
+        picked = rng.choice(len(others), n - 1, replace=False)
+        eps = [episode] + [
+            self.episode(others[int(k)], episode.scenario, episode.seed) for k in picked
+        ]
+        order = rng.permutation(n)
+        return [eps[int(k)] for k in order], int(np.flatnonzero(order == 0)[0])
+
+    def _choose_teacher(
+        self,
+        clients: list[TeacherClient],
+        tcfg: TransferConfig,
+        code: np.ndarray,
+        first: Observation,
+        acfg: AgentConfig,
+        key: list[int],
+    ) -> int | None:
+        """The teacher the student takes: by auction on bids with its first view, or at
+        random (its own stream, so the episode's other draws do not move)."""
+        if tcfg.choice == "random":
+            return int(np.random.default_rng([*key, 17]).integers(len(clients)))
+        result = run_auction(clients, code, first.rgb, acfg.localize.image, tcfg.auction_deadline_s)
+        return result.winner
 
 
 def student_ros_maps(student: Student, folder: Path) -> dict[Path, bytes]:

@@ -31,7 +31,7 @@ from connav.agent import AgentConfig
 from connav.config import from_dict, load_yaml_mapping, to_dict
 from connav.data.episodes import SCENARIOS
 from connav.errors import ConnavError
-from connav.eval.episode import LOCALIZERS, METHODS
+from connav.eval.episode import LOCALIZERS, MAX_TEACHERS, METHODS, TEACHER_CHOICES
 from connav.transfer.localizers import ANCHORS
 from connav.transfer.network import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, RemoteTeacher
 
@@ -51,7 +51,9 @@ class SweepConfig:
     ``p_errors`` apply to ``proposed`` with the ``synthetic`` localiser only; ``anchor`` is
     that localiser's pose of a right answer. ``agent`` overrides the student's settings
     (e.g. ``max_steps``); its ``method`` comes from ``methods`` and may not be set.
-    ``teacher_camera_px``: the side of the teacher's views [px]. ``hypotheses``: how many of
+    ``teachers``: ``proposed`` asks among its own teacher and ``teachers - 1`` whose
+    histories are elsewhere in the house, taking one by ``teacher_choice`` (``auction`` or
+    ``random``; see ``TransferConfig``). ``teacher_camera_px``: the side of the teacher's views [px]. ``hypotheses``: how many of
     the localiser's hypotheses ``proposed`` merges (the paper's top N = 5). ``teacher``: a
     remote proxy (``tcp://HOST:PORT``) that every ``proposed`` episode asks instead, with its
     CurveZMQ keys (``teacher_key``: its public ``NAME.key``; ``client_key``: the students'
@@ -77,6 +79,8 @@ class SweepConfig:
     teacher_timeout_s: float = DEFAULT_TIMEOUT_S
     teacher_retries: int = DEFAULT_RETRIES
     episodes: str | None = None
+    teachers: int = 1
+    teacher_choice: str = "auction"
 
 
 # The grid's episode axes: an episodes file states them itself.
@@ -261,6 +265,15 @@ def validate(cfg: SweepConfig) -> None:
         raise field_error("teacher_camera_px", f"must be >= 32, got {cfg.teacher_camera_px}")
     if cfg.hypotheses < 1:
         raise field_error("hypotheses", f"must be >= 1, got {cfg.hypotheses}")
+    if not 1 <= cfg.teachers <= MAX_TEACHERS:
+        raise field_error("teachers", f"must be in 1..{MAX_TEACHERS}, got {cfg.teachers}")
+    if cfg.teacher_choice not in TEACHER_CHOICES:
+        raise field_error(
+            "teacher_choice",
+            f"unknown {cfg.teacher_choice!r} (known: {', '.join(TEACHER_CHOICES)})",
+        )
+    if cfg.teachers > 1 and cfg.teacher is not None:
+        raise field_error("teachers", "several teachers run in process only, not with 'teacher'")
     if not cfg.scene_cache:
         raise field_error("scene_cache", "is an empty string")
     remote_teacher(cfg)

@@ -46,12 +46,20 @@ class _Settings:
     teacher_camera_px: int
     teacher: RemoteTeacher | None = None
     hypotheses: int = 5
+    teachers: int = 1
+    teacher_choice: str = "auction"
 
 
 def settings_of(cfg: SweepConfig) -> _Settings:
     """What every episode of ``cfg`` shares (its remote teacher checked)."""
     return _Settings(
-        cfg.agent, cfg.anchor, cfg.teacher_camera_px, remote_teacher(cfg), cfg.hypotheses
+        cfg.agent,
+        cfg.anchor,
+        cfg.teacher_camera_px,
+        remote_teacher(cfg),
+        cfg.hypotheses,
+        cfg.teachers,
+        cfg.teacher_choice,
     )
 
 
@@ -102,6 +110,8 @@ class _Worker:
                 anchor=self.settings.anchor,
                 teacher_camera_px=self.settings.teacher_camera_px,
                 hypotheses=self.settings.hypotheses,
+                teachers=self.settings.teachers,
+                choice=self.settings.teacher_choice,
             )
         return runner.run(
             task.target,

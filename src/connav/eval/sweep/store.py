@@ -197,6 +197,8 @@ class ResultStore:
                     "or choose another --db"
                 )
             stored = yaml.safe_load(meta.get("config", "")) or {}
+            # A field an earlier version did not write holds its default there.
+            stored = {**sweep_to_dict(SweepConfig()), **stored}
             diff = _first_difference(stored, sweep_to_dict(cfg))
             if diff is not None:
                 raise ConnavError(
