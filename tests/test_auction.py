@@ -133,7 +133,68 @@ def test_several_teachers_in_an_episode(house) -> None:  # type: ignore[no-untyp
     # The auction's bids are paid on top of what the chosen teacher is asked.
     if records[0]["chosen_own"]:
         assert records[0]["bytes_up"] > one["bytes_up"]
-    with pytest.raises(ConnavError, match="teachers must be in 1..16"):
+    with pytest.raises(ConnavError, match=r"teachers must be in 1\.\.16"):
         TransferConfig(teachers=0)
     with pytest.raises(ConnavError, match="unknown teacher choice 'best'"):
         TransferConfig(choice="best")
+
+
+def test_forget_teachers_keeps_the_proxies_used_last(house) -> None:  # type: ignore[no-untyped-def]
+    """Least recently used out first; a proxy asked for again counts as used (stand-ins in
+    the cache, so that nothing is rendered)."""
+    from connav.eval.episode import EpisodeRunner, TransferConfig
+    from connav.perception.cellhead import DEFAULT_HEAD
+
+    runner = EpisodeRunner(house.scene, house.config)
+    tcfg = TransferConfig()
+    eps = [runner.episode(o.id, "start", 0) for o in house.scene.targets[:3]]
+    stand_ins = [object() for _ in eps]
+    for e, p in zip(eps, stand_ins, strict=True):
+        key = (e.target_id, e.scenario, e.seed, tcfg.teacher_camera_px, DEFAULT_HEAD)
+        runner._proxies[key] = p  # type: ignore[assignment]
+    assert runner.proxy(eps[0], tcfg) is stand_ins[0]  # used again: now the most recent
+    runner.forget_teachers(keep=2)
+    assert list(runner._proxies.values()) == [stand_ins[2], stand_ins[0]]
+    assert runner._episodes  # kept with the proxies
+    runner.forget_teachers()
+    assert not runner._proxies and not runner._episodes
+
+
+def test_the_auction_table_by_hand() -> None:
+    from connav.errors import ConnavError
+    from connav.eval.auction_eval import auction_markdown, auction_table
+
+    def row(target: int, spl: float, own: bool | None = None, up: int = 1000) -> dict:
+        r = {
+            "scenario": "start",
+            "target_id": target,
+            "seed": 0,
+            "spl": spl,
+            "success": spl > 0,
+            "bytes_up": up,
+            "bytes_down": 100,
+        }
+        if own is not None or up == 2000:
+            r["chosen_own"] = own
+        return r
+
+    rows = {
+        "auction": [row(1, 0.5, True, 2000), row(2, 0.2, False, 2000), row(3, 0.9, None, 2000)],
+        "random": [row(1, 0.1, False, 2000), row(2, 0.2, True, 2000), row(3, 0.3, False, 2000)],
+        "oracle": [row(1, 0.5), row(2, 0.8), row(3, 0.9), row(4, 1.0)],  # 4: not in all
+    }
+    t = {x["condition"]: x for x in auction_table(rows)}
+    a = t["auction"]
+    assert a["episodes"] == 3 and a["spl"] == pytest.approx(1.6 / 3)
+    assert a["spl_minus_oracle"] == pytest.approx((0.0 - 0.6 + 0.0) / 3)
+    assert a["auction_minus_random"][0] == pytest.approx((0.4 + 0.0 + 0.6) / 3)
+    assert a["own_teacher"] == pytest.approx(1 / 3) and a["no_teacher"] == pytest.approx(1 / 3)
+    assert a["kb_up"] == pytest.approx(2.0) and t["oracle"]["own_teacher"] is None
+    assert t["random"]["auction_minus_random"] is None
+    lo, hi = a["spl_ci"]
+    assert lo <= a["spl"] <= hi
+    assert "| start | auction | 3 |" in auction_markdown(list(t.values()))
+    with pytest.raises(ConnavError, match="oracle"):
+        auction_table({"auction": rows["auction"]})
+    with pytest.raises(ConnavError, match="unknown conditions"):
+        auction_table({**rows, "best": []})

@@ -214,7 +214,9 @@ class EpisodeRunner:
         """The proxy over the episode's teacher history (built once per episode, camera and
         cell head; the head's teacher-map settings, ``TEACHER_MAP_CONFIGS``)."""
         key = (episode.target_id, episode.scenario, episode.seed, transfer.teacher_camera_px, head)
-        if key not in self._proxies:
+        if key in self._proxies:  # the most recently used last (forget_teachers keeps those)
+            self._proxies[key] = self._proxies.pop(key)
+        else:
             history = self.teacher_history(episode, transfer.teacher_camera_px)
             self._proxies[key] = StudentProxy(
                 history,
@@ -274,12 +276,16 @@ class EpisodeRunner:
             episode = dataclasses.replace(episode, student_start=student_start)
         return episode
 
-    def forget_teachers(self) -> None:
+    def forget_teachers(self, keep: int = 0) -> None:
         """Drop the cached proxies (teacher histories, their codes and localisers), episodes
         and view codes: a sweep calls this when it moves on to the next (scenario, target), or
-        memory grows by ~20 MB per episode."""
-        self._proxies.clear()
-        self._episodes.clear()
+        memory grows by ~20 MB per episode. ``keep``: the proxies used last that stay (and
+        every episode), for students with several teachers, whose teachers come back in other
+        groups (~12 MB each at 224 px)."""
+        for key in list(self._proxies)[: max(len(self._proxies) - keep, 0)]:
+            del self._proxies[key]
+        if not keep:
+            self._episodes.clear()
         if self._view_codes is not None:
             self._view_codes.clear()
         if self.sim.render_cache is not None:

@@ -35,6 +35,9 @@ from connav.transfer.network import RemoteTeacher
 from connav.world.scene import Scene
 
 EXECUTORS = ("serial", "process", "ray")
+# Proxies a worker keeps across groups when students have several teachers (each target's
+# teacher is then asked in several groups): ~12 MB each at 224 px.
+KEEP_PROXIES = 128
 
 
 @dataclass(frozen=True)
@@ -99,7 +102,8 @@ class _Worker:
         group = group_of(task)
         if self.group is not None and group != self.group and self.group[0] in self.runners:
             # The previous group's teacher side is not needed again (groups are contiguous).
-            self.runners[self.group[0]].forget_teachers()
+            keep = KEEP_PROXIES if self.settings.teachers > 1 else 0
+            self.runners[self.group[0]].forget_teachers(keep)
         self.group = group
         runner = self.runner(task.scene)
         transfer = None
