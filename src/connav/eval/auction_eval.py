@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from connav.errors import ConnavError
+from connav.fileio import atomic_write_many
 from connav.eval.report import bootstrap_ci
 from connav.eval.sweep.config import SweepConfig
 from connav.eval.sweep.store import load_rows
@@ -157,3 +158,23 @@ def experiment_rows(out: Path) -> dict[str, list[dict[str, Any]]]:
         "oracle": [r for r in single if r["method"] == "proposed"],
         "wo_merge": [r for r in single if r["method"] == "wo_merge"],
     }
+
+
+def run_auction_experiment(
+    out: Path,
+    configs: Mapping[str, SweepConfig],
+    executor: str = "process",
+    workers: int | None = 2,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run the experiment's sweeps (:func:`experiment_configs`) into ``out/NAME.sqlite``, one
+    after the other (their episodes share task keys, so each is a database of its own; a
+    rerun resumes each), then write ``out/auction.md`` and return the table."""
+    from connav.eval.runner import run_sweep
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name, cfg in configs.items():
+        run_sweep(cfg, out / f"{name}.sqlite", executor, workers, resume=True, progress=progress)
+    table = auction_table(experiment_rows(out))
+    atomic_write_many({out / "auction.md": auction_markdown(table).encode()})
+    return table
