@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 
 from connav.errors import ConnavError
-from connav.fileio import atomic_write_many
 from connav.eval.report import bootstrap_ci
 from connav.eval.sweep.config import SweepConfig
 from connav.eval.sweep.store import load_rows
+from connav.fileio import atomic_write_many
 
 CONDITIONS = ("auction", "random", "oracle", "wo_merge")
 COLUMNS = (
