@@ -112,6 +112,38 @@ def test_an_episode_over_loopback_equals_the_in_process_one(runner, target) -> N
     assert server.stats.requests == server.stats.ok == 1 + a["localizations"]
 
 
+@pytest.mark.slow
+def test_an_auction_over_loopback_equals_the_in_process_one(runner, target) -> None:  # type: ignore[no-untyped-def]
+    """Three teachers served on three sockets, in the order the runner gives them in process:
+    the student bids to each, takes the same one and runs the same episode; only which
+    endpoint it took is said instead of whether it was its own."""
+    import dataclasses
+
+    many = dataclasses.replace(TRANSFER, teachers=3)
+    local = runner.run(target, "start_goal", "proposed", 0, AGENT, transfer=many)
+    eps, _own = runner.teacher_episodes(runner.episode(target, "start_goal", 0), 3)
+    proxies = [runner.configured_proxy(e, TRANSFER) for e in eps]
+    servers = [ProxyServer(p, "tcp://127.0.0.1:0").start() for p in proxies]
+    try:
+        teachers = [RemoteTeacher(str(s.endpoint), timeout_s=30.0, retries=0) for s in servers]
+        remote = runner.run(
+            target, "start_goal", "proposed", 0, AGENT, transfer=TRANSFER, teacher=teachers
+        )
+    finally:
+        for s in servers:
+            s.stop()
+    a, b = local.record(), remote.record()
+    assert b.pop("transfer_error") is None and b["teachers"] == 3
+    taken = b.pop("teacher")
+    assert b.pop("chosen_own") is None and a.pop("chosen_own") in (True, False)
+    asked = [s for s in servers if s.stats.requests > 1]  # a bid, then the map and more
+    assert len(asked) <= 1 and all(s.stats.requests >= 1 for s in servers)  # all bid
+    if asked:
+        assert taken == asked[0].endpoint
+    a.pop("wall_s"), b.pop("wall_s"), a.pop("teacher_map_error_m"), b.pop("teacher_map_error_m")
+    assert a == b
+
+
 class _StopAfter:
     """The proxy, whose server stops (sockets closed) right after its ``n``-th reply."""
 
@@ -349,6 +381,12 @@ def test_proxy_and_teacher_options_refuse_bad_input(tmp_path: Path, house) -> No
     assert_error(run(*base, "--method", "proposed", "--teacher", "tcp://127.0.0.1:5",
                      "--teacher-key", tmp_path / "nope.key", "--client-key",
                      tmp_path / "keys/student.key_secret"), "key file not found")  # fmt: skip
+    assert_error(run(*base, "--method", "proposed", "--teacher", "tcp://127.0.0.1:5",
+                     "--teacher", "tcp://127.0.0.1:6", "--teacher-key", tmp_path / "a.key"),
+                 "one --teacher-key per --teacher (2), got 1", absent=(tmp_path / "ep",))  # fmt: skip
+    assert_error(run(*base, "--method", "proposed", "--teacher", "tcp://127.0.0.1:5",
+                     "--teacher", "tcp://127.0.0.1:6", "--teacher-choice", "best"),
+                 "unknown teacher choice 'best'")  # fmt: skip
     assert_error(run("sweep", "--preset", "paper", "--db", tmp_path / "s.sqlite", "--teacher",
                      "tcp://127.0.0.1:5"), "config field 'teacher'", "learned",
                  absent=(tmp_path / "s.sqlite",))  # fmt: skip

@@ -33,12 +33,21 @@ def episode_run(
         str | None, typer.Option(help="Student start X,Y,YAW (world) instead of the generated one.")
     ] = None,
     teacher: Annotated[
-        str | None,
-        typer.Option(help="proposed: ask the proxy at tcp://HOST:PORT (connav proxy serve)."),
+        list[str] | None,
+        typer.Option(
+            help="proposed: ask the proxy at tcp://HOST:PORT (connav proxy serve); repeated: "
+            "several teachers, the student takes one by auction (--teacher-choice)."
+        ),
     ] = None,
     teacher_key: Annotated[
-        Path | None, typer.Option(help="The teacher's public key (NAME.key) for CurveZMQ.")
+        list[Path] | None,
+        typer.Option(
+            help="The teacher's public key (NAME.key) for CurveZMQ; one per --teacher, in order."
+        ),
     ] = None,
+    teacher_choice: Annotated[
+        str, typer.Option(help="Several --teacher: auction (bids) | random.")
+    ] = "auction",
     client_key: Annotated[
         Path | None, typer.Option(help="This student's keypair (NAME.key_secret) for CurveZMQ.")
     ] = None,
@@ -76,7 +85,8 @@ def episode_run(
         if ros_maps is not None and ros_maps.exists() and not ros_maps.is_dir():
             raise ConnavError(f"--ros-maps {ros_maps} is a file, not a folder")
         remote = None
-        if teacher is not None:
+        teachers, keys = teacher or [], teacher_key or []
+        if teachers:
             from connav.transfer.network import RemoteTeacher
 
             if method != "proposed":
@@ -85,13 +95,26 @@ def episode_run(
                 raise ConnavError(
                     "a --teacher runs its own (learned) localiser: drop --localizer and --pe"
                 )
+            if keys and len(keys) != len(teachers):
+                raise ConnavError(
+                    f"give one --teacher-key per --teacher ({len(teachers)}), got {len(keys)}"
+                )
             localizer = "learned"
-            remote = RemoteTeacher.from_options(
-                teacher, teacher_key, client_key, teacher_timeout_s, teacher_retries
-            )
-        elif teacher_key is not None or client_key is not None:
+            remote = [
+                RemoteTeacher.from_options(
+                    t,
+                    keys[i] if keys else None,
+                    client_key,
+                    teacher_timeout_s,
+                    teacher_retries,
+                )
+                for i, t in enumerate(teachers)
+            ]
+        elif keys or client_key is not None:
             raise ConnavError("--teacher-key and --client-key apply with --teacher")
-        transfer = TransferConfig(localizer=localizer or "synthetic", p_error=pe)
+        transfer = TransferConfig(
+            localizer=localizer or "synthetic", p_error=pe, choice=teacher_choice
+        )
         agent = AgentConfig(student=student)
         runner = EpisodeRunner(Scene.load(scene))
         res = runner.run(

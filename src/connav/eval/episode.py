@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -311,14 +312,15 @@ class EpisodeRunner:
         agent: AgentConfig | None = None,
         student_start: SE2 | None = None,
         transfer: TransferConfig | None = None,
-        teacher: RemoteTeacher | None = None,
+        teacher: RemoteTeacher | Sequence[RemoteTeacher] | None = None,
     ) -> EpisodeOutcome:
         """One episode; ``student_start`` (world frame) overrides the generated start;
         ``transfer`` configures ``proposed`` (default ``TransferConfig()``: synthetic, P^E 0).
         With ``teacher``, ``proposed`` asks that remote proxy instead of building one here
         (``transfer`` then only states, for the record, which localiser the teacher runs); a
         teacher that stops answering leaves the student alone, ``transfer_failed`` in the
-        record."""
+        record. Several remote teachers: the student takes one by ``transfer.choice`` (its
+        ``teachers`` count applies in process only)."""
         if method not in METHODS:
             raise ConnavError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
         if scenario not in SCENARIOS:
@@ -327,10 +329,10 @@ class EpisodeRunner:
         episode = self.episode(target_id, scenario, seed, student_start)
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
         rng = np.random.default_rng([seed, target_id, 7])
-        remote: ZmqTransport | None = None
+        remotes: list[ZmqTransport] = []
         tcfg = transfer or TransferConfig()
         clients: list[TeacherClient] = []
-        drives: list[np.ndarray] = []  # each teacher's drive (world frame), its map's frame
+        drives: list[np.ndarray | None] = []  # each teacher's drive (world): its map's frame
         own = 0  # the episode's own teacher among them
         if method == "proposed":
             if teacher is None:
@@ -340,8 +342,15 @@ class EpisodeRunner:
                     clients.append(TeacherClient(InProcessTransport(proxy)))
                     drives.append(ep.teacher_path)
             else:
-                remote = teacher.connect()
-                clients, drives = [TeacherClient(remote)], [episode.teacher_path]
+                many = [teacher] if isinstance(teacher, RemoteTeacher) else list(teacher)
+                if not many:
+                    raise ConnavError("no remote teacher given")
+                remotes = [t.connect() for t in many]
+                clients = [TeacherClient(r) for r in remotes]
+                # One remote teacher is the episode's own (its drive gives the record's map
+                # error); of several, which one is not known here.
+                drives = [episode.teacher_path] if len(clients) == 1 else [None] * len(clients)
+                own = -1
             # The teacher's side (recording, structuring its history) is done before the
             # student sets out and shared by every episode on it: not the episode's time.
             t0 = time.perf_counter()
@@ -365,8 +374,8 @@ class EpisodeRunner:
         try:
             trace = student.run(target_id, first)
         finally:
-            if remote is not None:
-                remote.close()
+            for r in remotes:
+                r.close()
         metrics = episode_metrics(
             self.sim.nav,
             episode.goal_cells,
@@ -377,10 +386,14 @@ class EpisodeRunner:
         wall = time.perf_counter() - t0
         centre = self.scene.object(target_id).centre[:2]
         t_err = m_err = f_err = None
-        if student.teacher_map is not None and len(student.teacher_map.indices):
-            assert chosen is not None
+        drive = None if chosen is None else drives[chosen]
+        if (
+            drive is not None
+            and student.teacher_map is not None
+            and len(student.teacher_map.indices)
+        ):
             best = _best_xy(student.teacher_map.dense(), student.teacher_map.grid)
-            t_err = float(np.hypot(*(SE2(*drives[chosen][0]).apply(best) - centre)))
+            t_err = float(np.hypot(*(SE2(*drive[0]).apply(best) - centre)))
         if student.teacher_aligned:
             merged = np.maximum.reduce(student.teacher_aligned)
             if merged.max() > 0:
@@ -390,6 +403,10 @@ class EpisodeRunner:
         if top0 is not None and top0.max() > 0:
             best = _best_xy(top0, student.grid)
             f_err = float(np.hypot(*(episode.student_start.apply(best) - centre)))
+        endpoint = None  # the remote teacher asked: the chosen one, else the first
+        if method == "proposed" and teacher is not None:
+            many = [teacher] if isinstance(teacher, RemoteTeacher) else list(teacher)
+            endpoint = many[chosen if chosen is not None else 0].endpoint
         entered, nearest = _approach(self.sim, self.scene, target_id, episode, trace)
         return EpisodeOutcome(
             episode,
@@ -406,13 +423,13 @@ class EpisodeRunner:
             t_err,
             m_err,
             f_err,
-            teacher.endpoint if method == "proposed" and teacher is not None else None,
+            endpoint,
             acfg.student,
             entered,
             nearest,
             len(clients) if clients else 1,
             tcfg.choice if len(clients) > 1 else None,
-            None if chosen is None or len(clients) < 2 else chosen == own,
+            None if chosen is None or len(clients) < 2 or own < 0 else chosen == own,
         )
 
     def teacher_episodes(self, episode: Episode, n: int) -> tuple[list[Episode], int]:
