@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.special import expit
 
 from conftest import tiny_proxy
 from connav.geometry import SE2, GridSpec
@@ -551,11 +552,24 @@ def test_the_map_forms(proxy) -> None:  # type: ignore[no-untyped-def]
     v1 = proxy.handle(encode(ObjectMapQuery(1, code=code)))
     assert client.object_map(code) is not None and transport.bytes_down == len(v1)
     assert proxy.handle(encode(ObjectMapQuery(1, code=code, form="sparse"))) == v1
-    # dense: every cell with p > 0.
+    # dense: the whole map, every covered cell with its probability (below 0.5 too), the
+    # full path's log-odds; where the sparse path sums a cell (it can reach even odds) the
+    # same probability, and the cells at p >= 0.5 are the same cells.
     dense = client.object_map(code, "dense")
     assert dense is not None
-    assert dense.indices.tolist() == np.flatnonzero(prob.ravel() > 0).tolist()
-    np.testing.assert_allclose(dense.values, prob.ravel()[dense.indices], atol=1 / 510)
+    unit = (code / np.linalg.norm(code)).astype(np.float32)
+    sims = proxy.matcher.scores(unit, proxy.codes)
+    lo, covered = proxy.answers.views.logodds(sims)
+    assert dense.indices.tolist() == np.flatnonzero(covered.ravel()).tolist()
+    np.testing.assert_allclose(dense.values, expit(lo.ravel()[dense.indices]), atol=1 / 510)
+    assert np.count_nonzero(dense.values < 0.5) > np.count_nonzero(dense.values >= 0.5) > 0
+    reach = np.flatnonzero(prob.ravel() > 0)
+    np.testing.assert_allclose(
+        dense.dense()[np.unravel_index(reach, prob.shape)], prob.ravel()[reach], atol=1 / 510
+    )
+    high = dense.indices[dense.values >= 0.5]
+    assert set(high.tolist()) <= set(np.flatnonzero(prob.ravel() >= 0.5 - 1 / 510).tolist())
+    assert transport.bytes_down > 2 * len(v1)
     # peaks: the peak finder's cells, sorted as the codec sends them.
     for k in (1, 2, 64):
         peaks = client.object_map(code, "peaks", k)

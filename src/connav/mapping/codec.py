@@ -52,17 +52,28 @@ class SparseMap:
 
 
 def sparsify(
-    values: np.ndarray, grid: GridSpec, top_k: int = 256, threshold: float = 0.5
+    values: np.ndarray,
+    grid: GridSpec,
+    top_k: int = 256,
+    threshold: float = 0.5,
+    mask: np.ndarray | None = None,
 ) -> SparseMap:
-    """The ``top_k`` largest cells of ``values`` (``grid.shape``) at or above ``threshold``;
-    ties broken by the lower index, so the choice is deterministic."""
+    """The ``top_k`` largest cells of ``values`` (``grid.shape``) at or above ``threshold``
+    (and, with ``mask``, of ``grid.shape``, among its True cells only); ties broken by the
+    lower index, so the choice is deterministic."""
     v = np.asarray(values, dtype=np.float32)
     if v.shape != grid.shape:
         raise ValueError(f"values {v.shape} do not match the grid {grid.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError("map values must be finite")
     flat = v.ravel()
-    cand = np.nonzero(flat >= threshold)[0]
+    keep = flat >= threshold
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != grid.shape:
+            raise ValueError(f"mask {m.shape} does not match the grid {grid.shape}")
+        keep &= m.ravel()
+    cand = np.nonzero(keep)[0]
     if len(cand) > top_k:
         order = np.lexsort((cand, -flat[cand]))[:top_k]
         cand = cand[order]

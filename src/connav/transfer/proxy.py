@@ -9,8 +9,8 @@ history folder in ``.connav/`` — and then answers (:class:`MapAnswers`):
   history, in the teacher's frame, sparsified (top ``top_k`` cells with p ≥ 0.5);
 * **localize**: a student view image → the localiser's hypotheses, or ``novel``;
 * **bid**: a target code (and a view) → how good the map is (:meth:`StudentProxy.bid`);
-* the object map in other **forms** (:meth:`StudentProxy.object_map`): ``dense`` (every
-  cell computed), ``peaks`` (the ``k`` best separated peaks, ``connav.mapping.peaks``) or
+* the object map in other **forms** (:meth:`StudentProxy.object_map`): ``dense`` (the
+  whole map: every covered cell with its probability, below 0.5 too), ``peaks`` (the ``k`` best separated peaks, ``connav.mapping.peaks``) or
   ``text`` (the two best peaks in words from the student's view, :meth:`StudentProxy.describe`).
 
 :meth:`StudentProxy.handle` takes request bytes and always returns reply bytes (an ``error``
@@ -80,7 +80,6 @@ __all__ = [
 PEAK_SEPARATION_M = 1.0  # forms peaks and text: the peaks are at least this far apart
 TEXT_PEAKS = 2  # form text: the best and the second guess
 BID_NEAR_M = 1.0  # a bid's mass_near: the share within this of the best cell
-_ABOVE_ZERO = float(np.nextafter(np.float32(0.0), np.float32(1.0)))  # form dense: p > 0
 
 
 class Localizer(Protocol):
@@ -123,6 +122,15 @@ class MapAnswers:
             prob[cells] = expit(lo)
             out.append(prob.reshape(grid.shape))
         return out
+
+    def dense_probability(self, unit_code: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(probability, covered)``: the whole object map of a unit target code (checked
+        by the caller) as computed before any threshold — every covered cell with its
+        probability, below even odds too (``StackedViews.logodds``, the full path), and the
+        ``(rows, cols)`` mask of the cells some view covers (the others: no information)."""
+        sims = self.matcher.scores(np.asarray(unit_code, dtype=np.float32), self._matrix)
+        lo, covered = self.views.logodds(sims.reshape(self._shape))
+        return expit(lo).astype(np.float32), covered
 
     def query(self, unit_code: np.ndarray) -> SparseMap:
         """The sparse map of a unit target code (checked by the caller)."""
@@ -219,9 +227,10 @@ class StudentProxy:
         self, target_code: np.ndarray, form: str = "sparse", k: int | None = None
     ) -> SparseMap:
         """The target's object map as the student asked for it: ``sparse`` (the top
-        ``top_k`` cells with p ≥ 0.5), ``dense`` (every cell with p > 0, at most
-        ``codec.MAX_SENT``, the best kept) or ``peaks`` (the ``k`` best peaks at least
-        :data:`PEAK_SEPARATION_M` apart, p ≥ 0.5). The ``text`` form is :meth:`describe`."""
+        ``top_k`` cells with p ≥ 0.5), ``dense`` (the whole map: every covered cell with its
+        probability, below 0.5 too, at most ``codec.MAX_SENT``, the best kept) or ``peaks``
+        (the ``k`` best peaks at least :data:`PEAK_SEPARATION_M` apart, p ≥ 0.5). The
+        ``text`` form is :meth:`describe`."""
         if form not in MAP_FORMS or form == "text":
             raise MessageError(f"object-map form {form!r} is not a map (sparse, dense, peaks)")
         if k is not None and form != "peaks":
@@ -229,10 +238,11 @@ class StudentProxy:
         unit = self._unit_code(target_code)
         if form == "sparse":
             return self.answers.query(unit)
-        prob = self.answers.probabilities(unit[None])[0]
         grid = self.grid
         if form == "dense":
-            return sparsify(prob, grid, min(grid.rows * grid.cols, MAX_SENT), _ABOVE_ZERO)
+            whole, covered = self.answers.dense_probability(unit)
+            return sparsify(whole, grid, MAX_SENT, 0.0, covered)
+        prob = self.answers.probabilities(unit[None])[0]
         if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 1 <= k <= MAX_PEAKS:
             raise MessageError(f"the form 'peaks' needs k in 1..{MAX_PEAKS}, got {k!r}")
         cells = np.sort(find_peaks(prob, grid, k, PEAK_SEPARATION_M))
