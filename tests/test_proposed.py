@@ -87,13 +87,15 @@ def test_bad_transfer_config_is_refused() -> None:
 
 
 class _Recorder:
-    """The real in-process transport, keeping each localize request and its reply."""
+    """The real in-process transport, keeping each request and each localize request with
+    its reply."""
 
     def __init__(self, proxy) -> None:  # type: ignore[no-untyped-def]
         from connav.transfer.transport import InProcessTransport
 
         self.inner = InProcessTransport(proxy)
         self.localize: list[tuple[object, object]] = []
+        self.requests: list[object] = []
 
     @property
     def bytes_up(self) -> int:
@@ -108,6 +110,7 @@ class _Recorder:
 
         reply = self.inner.request(data)
         msg = decode(data)
+        self.requests.append(msg)
         if isinstance(msg, LocalizeQuery) and reply is not None:
             self.localize.append((msg, decode(reply)))
         return reply

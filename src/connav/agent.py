@@ -8,7 +8,12 @@ Methods (:data:`METHODS`):
   aligned under the localisation hypotheses (asked for at the start and at every reached
   sub-goal; the latest answer that is not ``novel`` is the one merged): max → primary, sum →
   secondary. A teacher that does not answer leaves the student on its own (``wo_merge``),
-  and the trace records it.
+  and the trace records it. The map comes in the student's ``answer_form``
+  (``connav.transfer.transport.ANSWER_FORMS``): a map form (``sparse``, the default,
+  ``dense``, ``peaksK``) is aligned as above; ``text`` sends the student's first view with
+  the question, and the words of the reply (``connav.transfer.verbal``) become a prior map
+  in the student's own frame, relative to where it took that view, merged at once as one
+  aligned map: no localisation query at all.
 
 Loop: observe → update the obstacle map (depth, every action) and the student's object map
 (RGB through the CNN, the views of each look-around by default; cells within
@@ -40,8 +45,9 @@ from connav.perception.cellhead import DEFAULT_HEAD, SHIPPED_HEADS, CellMatcher
 from connav.planning.global_planner import PlannerInput, Subgoal, make_planner
 from connav.planning.local_planner import LocalPlanner
 from connav.planning.viewpoints import SearchConfig
+from connav.transfer import verbal
 from connav.transfer.images import ImageEncoding
-from connav.transfer.transport import TeacherClient
+from connav.transfer.transport import TeacherClient, parse_answer_form
 from connav.world.sim import IndoorSim, Observation
 
 METHODS = ("wo_merge", "frontier", "proposed")
@@ -158,10 +164,14 @@ class Student:
         rng: np.random.Generator,
         teacher: TeacherClient | None = None,
         code_cache: dict[bytes, np.ndarray] | None = None,
+        answer_form: str = "sparse",
     ) -> None:
         """``code_cache``: the CNN's codes of views already seen, by a hash of their pixels,
         shared with other students of the same house (exact with one torch thread: a view's
-        code does not depend on the batch it is computed in, tested)."""
+        code does not depend on the batch it is computed in, tested). ``answer_form``: the
+        form the teacher is asked to answer in (see the module docstring)."""
+        self._form = parse_answer_form(answer_form)  # refuses an unknown form, naming the known
+        self.answer_form = answer_form
         if config.method not in _PLANNER_OF:
             raise ConnavError(f"unknown method {config.method!r} (known: {', '.join(METHODS)})")
         if config.object_map_views not in OBJECT_MAP_VIEWS:
@@ -198,7 +208,8 @@ class Student:
         self._pending: list[tuple[np.ndarray, Observation]] = []  # (its RGB, the view)
         self.teacher = teacher if config.method == "proposed" else None
         self.code_cache = code_cache
-        self.teacher_map: SparseMap | None = None
+        self.teacher_map: SparseMap | None = None  # a map form's answer, teacher frame
+        self.teacher_text: str | None = None  # the answer in words (form text)
         self.teacher_aligned: list[np.ndarray] = []
         # The top hypothesis' aligned map at the first alignment (kept for the figures).
         self.first_top_aligned: np.ndarray | None = None
@@ -279,10 +290,41 @@ class Student:
 
     # ------------------------------------------------------------------ transfer
     def ask_teacher_map(self) -> None:
+        """Ask the teacher for its map of the target, in :attr:`answer_form`: a map form is
+        kept (:attr:`teacher_map`) to be aligned under the localisation hypotheses; the words
+        of form ``text`` become a prior merged at once (:meth:`_ask_teacher_words`)."""
         if self.teacher is None:
             return
-        self.teacher_map = self.teacher.object_map(self.target_code)
+        form, k = self._form
+        if form == "text":
+            self._ask_teacher_words()
+        else:
+            self.teacher_map = self.teacher.object_map(self.target_code, form, k)
         self._note_errors()
+
+    def _ask_teacher_words(self) -> None:
+        """Form ``text``: send the first view (the one the first look-around would be
+        localised with first) with the question, read the reply's guesses
+        (``verbal.parse``) and place them relative to that view's own-frame pose
+        (``verbal.prior``): one map already in the student's frame, merged as the only
+        aligned teacher map. No map is kept to align, so no localisation query follows."""
+        assert self.teacher is not None
+        if not self._views:
+            return
+        rgb, view = self._views[0]
+        text = self.teacher.describe(self.target_code, rgb, self._view_encoding())
+        if text is None:
+            return
+        self.teacher_text = text
+        guesses = verbal.parse(text)
+        if guesses:
+            prior = verbal.prior(guesses, view.pose, self.grid)
+            self.teacher_aligned = [prior]
+            self.first_top_aligned = prior
+
+    def _view_encoding(self) -> ImageEncoding | None:
+        """How this student sends a view (None: the camera's image, JPEG quality 90)."""
+        return None
 
     def localize(
         self, views: list[tuple[np.ndarray, Observation]], encoding: ImageEncoding | None = None

@@ -49,6 +49,7 @@ from connav.planning.viewpoints import (
     ViewpointPlanner,
     cone_table,
 )
+from connav.transfer.images import ImageEncoding
 from connav.transfer.transport import TeacherClient
 from connav.world.sim import IndoorSim, Observation
 
@@ -72,8 +73,11 @@ class SearchStudent(Student):
         rng: np.random.Generator,
         teacher: TeacherClient | None = None,
         code_cache: dict[bytes, np.ndarray] | None = None,
+        answer_form: str = "sparse",
     ) -> None:
-        super().__init__(sim, target_code, matcher, config, world, rng, teacher, code_cache)
+        super().__init__(
+            sim, target_code, matcher, config, world, rng, teacher, code_cache, answer_form
+        )
         self.rgb_views = 0  # views rendered so far (the localiser reads the latest of them)
         det = self.world.detector
         self.coverage = DetectorCoverage(
@@ -136,6 +140,10 @@ class SearchStudent(Student):
             blocked_moves=frozenset(self.blocked_moves),
             step_m=self.world.robot.step_m,
         )
+
+    def _view_encoding(self) -> ImageEncoding:
+        """A view goes as the localisation queries send it (``AgentConfig.localize.image``)."""
+        return self.config.localize.image
 
     # ------------------------------------------------------------------ acting
     def _on_bump(self, obs: Observation, action: str) -> None:

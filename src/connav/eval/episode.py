@@ -36,7 +36,7 @@ from connav.transfer.localizers import (
 )
 from connav.transfer.network import RemoteTeacher, ZmqTransport
 from connav.transfer.proxy import StudentProxy
-from connav.transfer.transport import InProcessTransport, TeacherClient
+from connav.transfer.transport import InProcessTransport, TeacherClient, parse_answer_form
 from connav.world.scene import Scene
 from connav.world.sim import IndoorSim, RenderCache
 from connav.world.targets import target_images
@@ -49,8 +49,10 @@ LOCALIZERS = ("synthetic", "learned")
 class TransferConfig:
     """How ``proposed`` talks to its teacher: the localiser, its error rate P^E, the
     teacher's camera (its history is recorded at ``teacher_camera_px``), how many cells the
-    proxy sends, and how many of the localiser's hypotheses come back to be merged (the
-    paper's top N = 5)."""
+    proxy sends, how many of the localiser's hypotheses come back to be merged (the
+    paper's top N = 5), and the form the teacher's map is asked in (``answer_form``, one of
+    ``connav.transfer.transport.ANSWER_FORMS``: ``sparse`` is the version-1 query,
+    ``docs/applications.md`` the others)."""
 
     localizer: str = "synthetic"
     p_error: float = 0.0
@@ -58,8 +60,10 @@ class TransferConfig:
     teacher_camera_px: int = 224
     top_k: int = 256
     hypotheses: int = 5
+    answer_form: str = "sparse"
 
     def __post_init__(self) -> None:
+        parse_answer_form(self.answer_form)  # refuses an unknown form, naming the known
         if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int):
             raise ConnavError(f"hypotheses must be an integer >= 1, got {self.hypotheses!r}")
         if self.hypotheses < 1:
@@ -102,6 +106,8 @@ class EpisodeOutcome:
     # centre come to the target's footprint.
     entered_goal: bool = False
     nearest_target_m: float | None = None
+    answer_form: str = "sparse"  # TransferConfig.answer_form of a proposed episode
+    teacher_text: str | None = None  # form text: the teacher's answer in words
 
     def record(self) -> dict[str, Any]:
         rec: dict[str, Any] = {
@@ -138,6 +144,10 @@ class EpisodeOutcome:
             errors = self.trace.transfer_errors
             rec["teacher"] = self.teacher
             rec["transfer_error"] = errors[0][:300] if errors else None
+        if self.answer_form != "sparse":  # only then: the rows of sparse keep their fields
+            rec["answer_form"] = self.answer_form
+        if self.answer_form == "text":
+            rec["teacher_text"] = self.teacher_text
         return rec
 
 
@@ -317,6 +327,7 @@ class EpisodeRunner:
             rng,
             client,
             None if self._view_codes is None else self._view_codes.setdefault(acfg.cell_head, {}),
+            tcfg.answer_form,
         )
         first = self.sim.reset(episode.student_start)
         try:
@@ -366,6 +377,8 @@ class EpisodeRunner:
             acfg.student,
             entered,
             nearest,
+            tcfg.answer_form if method == "proposed" else "sparse",
+            student.teacher_text,
         )
 
 

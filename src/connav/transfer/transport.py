@@ -8,14 +8,17 @@ a failed transfer as ``None`` (the student then goes on alone).
 
 from __future__ import annotations
 
+import re
 from typing import Protocol
 
 import numpy as np
 
+from connav.errors import ConnavError
 from connav.mapping.codec import SparseMap
 from connav.transfer.images import ImageEncoding
 from connav.transfer.messages import (
     MAP_FORMS,
+    MAX_PEAKS,
     BidQuery,
     BidReply,
     LocalizeQuery,
@@ -30,6 +33,25 @@ from connav.transfer.messages import (
 from connav.transfer.proxy import StudentProxy
 
 DEFAULT_PEAKS = 8  # object_map(form="peaks") without k
+
+#: The answer forms a student asks its teacher in (``TransferConfig.answer_form``): the map
+#: forms ``sparse`` (the version-1 query), ``dense`` and ``peaksK`` (the form ``peaks`` with
+#: ``k = K``, 1..64; the named ones are the experiment's), and ``text`` (the map in words).
+ANSWER_FORMS = ("sparse", "dense", "peaks1", "peaks5", "text")
+_KNOWN_FORMS = f"sparse, dense, peaks1 … peaks{MAX_PEAKS} (e.g. peaks1, peaks5), text"
+
+
+def parse_answer_form(name: str) -> tuple[str, int | None]:
+    """``(form, k)`` of an answer form's name (:data:`ANSWER_FORMS`): ``"peaks5"`` →
+    ``("peaks", 5)``, ``"dense"`` → ``("dense", None)``; anything else is refused naming the
+    known forms."""
+    if isinstance(name, str):
+        if name in ("sparse", "dense", "text"):
+            return name, None
+        m = re.fullmatch(r"peaks([1-9][0-9]?)", name)
+        if m and int(m.group(1)) <= MAX_PEAKS:
+            return "peaks", int(m.group(1))
+    raise ConnavError(f"unknown answer_form {name!r} (known: {_KNOWN_FORMS})")
 
 
 class Transport(Protocol):

@@ -34,6 +34,7 @@ from connav.errors import ConnavError
 from connav.eval.episode import LOCALIZERS, METHODS
 from connav.transfer.localizers import ANCHORS
 from connav.transfer.network import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, RemoteTeacher
+from connav.transfer.transport import parse_answer_form
 
 if TYPE_CHECKING:
     from connav.data.habitat import DatasetEpisode
@@ -57,6 +58,10 @@ class SweepConfig:
     CurveZMQ keys (``teacher_key``: its public ``NAME.key``; ``client_key``: the students'
     ``NAME.key_secret``) and the student's wait for one reply and retries. ``episodes``: a
     habitat-schema episodes file (``.json.gz``) to run instead of the grid's episodes.
+    ``answer_form``: the form ``proposed`` asks the teacher's map in
+    (``connav.transfer.transport.ANSWER_FORMS``); the store's key holds no form, so a sweep of
+    another form than ``sparse`` needs a database of its own (the store refuses to mix them),
+    and its YAML names the form only when it is not ``sparse``.
     """
 
     scenes: tuple[str, ...] = ("house:0",)
@@ -77,6 +82,7 @@ class SweepConfig:
     teacher_timeout_s: float = DEFAULT_TIMEOUT_S
     teacher_retries: int = DEFAULT_RETRIES
     episodes: str | None = None
+    answer_form: str = "sparse"
 
 
 # The grid's episode axes: an episodes file states them itself.
@@ -134,6 +140,8 @@ def sweep_to_dict(cfg: SweepConfig) -> dict[str, Any]:
     """A plain dict that :func:`sweep_from_dict` reads back (``agent.method`` left out)."""
     d = to_dict(cfg)
     d["agent"].pop("method", None)
+    if d.get("answer_form") == "sparse":  # the configs of sweeps before the forms, unchanged
+        del d["answer_form"]
     return d
 
 
@@ -263,6 +271,10 @@ def validate(cfg: SweepConfig) -> None:
         raise field_error("hypotheses", f"must be >= 1, got {cfg.hypotheses}")
     if not cfg.scene_cache:
         raise field_error("scene_cache", "is an empty string")
+    try:
+        parse_answer_form(cfg.answer_form)
+    except ConnavError as exc:
+        raise field_error("answer_form", str(exc)) from exc
     remote_teacher(cfg)
 
 

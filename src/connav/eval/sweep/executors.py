@@ -102,6 +102,7 @@ class _Worker:
                 anchor=self.settings.anchor,
                 teacher_camera_px=self.settings.teacher_camera_px,
                 hypotheses=self.settings.hypotheses,
+                answer_form=task.answer_form,
             )
         return runner.run(
             task.target,

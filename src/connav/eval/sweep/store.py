@@ -19,6 +19,10 @@ episode, and reading the rows back (:func:`load_rows`, :func:`load_meta`).
   ``resume`` its stored config must equal this one (else refused, naming the first field
   that differs) and the tasks whose key is there are skipped. A database without episodes
   (new, or killed before its first) is (re)initialised with this config either way.
+* **One answer form a database.** The key holds no answer form (``SweepConfig.answer_form``):
+  a database that holds episodes of one form refuses a sweep of another, resumed or not,
+  naming both forms, and an episode row of another form than its config's is never
+  inserted. A stored config that names no form is ``sparse`` (every sweep before the forms).
 """
 
 from __future__ import annotations
@@ -166,10 +170,13 @@ def _first_difference(a: dict[str, Any], b: dict[str, Any]) -> str | None:
 class ResultStore:
     """The results database of one sweep (see the module docstring for the rules)."""
 
-    def __init__(self, db: Path, conn: sqlite3.Connection, run: int) -> None:
+    def __init__(
+        self, db: Path, conn: sqlite3.Connection, run: int, answer_form: str = "sparse"
+    ) -> None:
         self.db = db
         self.conn = conn
         self.run = run
+        self.answer_form = answer_form  # of every proposed row here (SweepConfig.answer_form)
 
     @staticmethod
     def check(db: Path, cfg: SweepConfig, resume: bool) -> set[tuple[Any, ...]]:
@@ -191,12 +198,19 @@ class ResultStore:
             n = conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
             if n == 0:
                 return set()
+            stored = yaml.safe_load(meta.get("config", "")) or {}
+            form = stored.get("answer_form", "sparse") if isinstance(stored, dict) else None
+            if form != cfg.answer_form:
+                raise ConnavError(
+                    f"{db} holds {n} episodes of answer_form {form!r}, this sweep asks "
+                    f"{cfg.answer_form!r}; the store's key holds no form, so each form needs "
+                    "a database of its own: choose another --db"
+                )
             if not resume:
                 raise ConnavError(
                     f"{db} already holds {n} episodes; pass --resume to continue that sweep, "
                     "or choose another --db"
                 )
-            stored = yaml.safe_load(meta.get("config", "")) or {}
             diff = _first_difference(stored, sweep_to_dict(cfg))
             if diff is not None:
                 raise ConnavError(
@@ -250,7 +264,7 @@ class ResultStore:
             conn.close()
             raise
         assert cur.lastrowid is not None
-        return cls(db, conn, cur.lastrowid)
+        return cls(db, conn, cur.lastrowid, cfg.answer_form)
 
     def insert(self, task: Task, row: dict[str, Any]) -> None:
         """One episode in its own transaction."""
@@ -264,6 +278,14 @@ class ResultStore:
         ):
             if row.get(name) != want:  # the worker ran another episode than asked: a bug
                 raise ConnavError(f"episode {task} came back with {name}={row.get(name)!r}")
+        form = row.get("answer_form", "sparse")  # a record names only another form
+        if form != task.answer_form:
+            raise ConnavError(f"episode {task} came back with answer_form={form!r}")
+        if task.method == "proposed" and form != self.answer_form:
+            raise ConnavError(
+                f"{self.db} holds the episodes of answer_form {self.answer_form!r}; episode "
+                f"{task.key()} of answer_form {form!r} needs a database of its own"
+            )
         extra = {k: v for k, v in row.items() if k not in _VALUE_COLUMNS and k not in _RECORD_KEYS}
         cols = [*_KEY_COLUMNS, *_VALUE_COLUMNS, "extra", "run"]
         values = [

@@ -40,7 +40,9 @@ NO_LOCALIZER = ""  # key sentinel: the row has no localiser
 class Task(NamedTuple):
     """One episode of a sweep; ``p_e`` and ``localizer`` are None where they do not apply;
     ``start`` (world frame) is an episodes file's student start, None for the generated one.
-    The start is not part of the key: a file's (scene, scenario, target, seed) are unique."""
+    The start is not part of the key: a file's (scene, scenario, target, seed) are unique.
+    ``answer_form``: the form ``proposed`` asks the teacher's map in (``sparse`` for the
+    baselines); not part of the key either: one database holds one form (see the store)."""
 
     scene: str
     scenario: str
@@ -50,6 +52,7 @@ class Task(NamedTuple):
     p_e: float | None
     localizer: str | None
     start: SE2 | None = None
+    answer_form: str = "sparse"
 
     def key(self) -> tuple[str, str, str, float, str, int, int]:
         """The store's primary key, with the sentinels for None."""
@@ -67,15 +70,13 @@ class Task(NamedTuple):
 def expand_tasks(cfg: SweepConfig, target_ids: dict[str, list[int]]) -> list[Task]:
     """Every task of the grid in the fixed order (scene, scenario, target, seed, method,
     P^E); ``target_ids`` are each scene's resolved targets (see :func:`resolve`)."""
-    variants = _variants(cfg)
     return [
-        Task(scene, scenario, target, seed, method, pe, loc)
+        task
         for scene in cfg.scenes
         for scenario in cfg.scenarios
         for target in target_ids[scene]
         for seed in cfg.seeds
-        for method in cfg.methods
-        for pe, loc in (variants if method == "proposed" else [(None, None)])
+        for task in _method_tasks(cfg, scene, scenario, target, seed, None)
     ]
 
 
@@ -89,9 +90,13 @@ def _variants(cfg: SweepConfig) -> list[tuple[float | None, str | None]]:
 def _method_tasks(
     cfg: SweepConfig, scene: str, scenario: str, target: int, seed: int, start: SE2 | None
 ) -> list[Task]:
+    """The tasks of one (scene, scenario, target, seed): the methods as listed, P^E as
+    listed."""
     variants = _variants(cfg)
     return [
-        Task(scene, scenario, target, seed, method, pe, loc, start)
+        Task(scene, scenario, target, seed, "proposed", pe, loc, start, cfg.answer_form)
+        if method == "proposed"
+        else Task(scene, scenario, target, seed, method, None, None, start)
         for method in cfg.methods
         for pe, loc in (variants if method == "proposed" else [(None, None)])
     ]
