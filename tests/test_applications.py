@@ -1,14 +1,17 @@
 """The student asks in an answer form (``TransferConfig.answer_form``), the stores keep one
-form each.
+form each, and ``connav applications forms`` (the SPL-against-bytes experiment).
 
 Episodes run on house 0 (the ``house`` fixture) with the student started where the teacher
 ended its drive, so its first view is one the teacher took and every form gets an answer;
-the fixed-text case runs on the tiny room.
+the fixed-text case runs on the tiny room. The command's grid: house 0 saved to a folder,
+scenario ``start``, its first 2 targets, every form and ``wo_merge`` (12 episodes, serial).
 """
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import re
 from pathlib import Path
 from typing import Any
 
@@ -17,12 +20,14 @@ import pytest
 
 from connav.agent import AgentConfig
 from connav.errors import ConnavError
+from connav.eval.applications import FORMS, forms_sweeps
 from connav.eval.episode import EpisodeRunner, TransferConfig
 from connav.eval.runner import (
     ResultStore,
     SweepConfig,
     Task,
     load_rows,
+    run_sweep,
     sweep_from_dict,
     sweep_to_dict,
 )
@@ -31,8 +36,9 @@ from connav.search_student import SearchStudent
 from connav.transfer.transport import ANSWER_FORMS, TeacherClient
 from connav.transfer.verbal import parse
 from connav.world.sim import IndoorSim
+from test_cli import assert_error, assert_ok, run
 from test_proposed import _Recorder
-from test_runner import LATER, RECORD
+from test_runner import LATER, RECORD, strip
 
 SHORT = AgentConfig(max_steps=40)
 TARGET, SCENARIO = 1, "start_goal"
@@ -163,6 +169,7 @@ def test_an_unknown_form_is_refused_naming_the_known(bad: str) -> None:
 def test_named_forms_and_peaks_k_are_accepted() -> None:
     for f in (*ANSWER_FORMS, "peaks2", "peaks64"):
         assert TransferConfig(answer_form=f).answer_form == f
+    assert set(FORMS) == set(ANSWER_FORMS)
 
 
 def test_a_sweep_names_its_form_only_when_not_sparse() -> None:
@@ -217,3 +224,92 @@ def test_a_database_of_one_form_refuses_another(tmp_path: Path) -> None:
     assert ResultStore.check(old, SweepConfig(), True) == {s.key()}
     with pytest.raises(ConnavError, match="answer_form 'sparse', this sweep asks 'peaks1'"):
         ResultStore.check(old, SweepConfig(answer_form="peaks1"), True)
+
+
+# --------------------------------------------------------------------------- the command
+
+
+@pytest.fixture(scope="module")
+def scene_dir(house, tmp_path_factory: pytest.TempPathFactory) -> Path:  # type: ignore[no-untyped-def]
+    out = tmp_path_factory.mktemp("forms") / "house0"
+    house.scene.save(out)
+    return out
+
+
+def _table(md: str) -> dict[tuple[str, str], list[str]]:
+    cells = {}
+    for line in md.splitlines()[2:]:
+        parts = [p.strip() for p in line.strip("|").split("|")]
+        cells[(parts[0], parts[1])] = parts[2:]
+    return cells
+
+
+def test_the_forms_command_writes_the_rows_means(scene_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "forms"
+    args = ["applications", "forms", "--scene", scene_dir, "--targets", 2, "--scenarios"]
+    res = run(*args, "start", "--out", out, "--executor", "serial", "--no-progress")
+    assert_ok(res)
+    dbs = {f: out / f"{f}.sqlite" for f in (*FORMS, "wo_merge")}
+    assert all(p.is_file() for p in dbs.values()) and (out / "spl_bytes.png").is_file()
+    table = _table((out / "forms.md").read_text())
+    assert res.stdout == (out / "forms.md").read_text()
+    with (out / "forms.csv").open() as fh:
+        by_csv = {(r["scenario"], r["config"]): r for r in csv.DictReader(fh)}
+    assert set(table) == set(by_csv) == {("start", f) for f in dbs}
+    for name, db in dbs.items():
+        rows = load_rows(db)
+        assert len(rows) == 2 and {r["scenario"] for r in rows} == {"start"}
+        assert {r["method"] for r in rows} == {"wo_merge" if name == "wo_merge" else "proposed"}
+        forms = {r.get("answer_form", "sparse") for r in rows if r["method"] == "proposed"}
+        assert forms <= {name}
+        spl = sum(r["spl"] for r in rows) / 2
+        success = sum(bool(r["success"]) for r in rows) / 2
+        down = sum(r["bytes_down"] for r in rows) / 2
+        up = sum(r["bytes_up"] for r in rows) / 2
+        episodes, succ, spl_ci, down_txt, up_txt = table[("start", name)]
+        assert episodes == "2" and succ == f"{success:.2f}"
+        m = re.fullmatch(r"(\S+) \((\S+)–(\S+)\)", spl_ci)
+        assert m is not None and m.group(1) == f"{spl:.3f}"
+        assert float(m.group(2)) <= spl + 5e-4 and spl - 5e-4 <= float(m.group(3))
+        assert (down_txt, up_txt) == (f"{down:,.0f}", f"{up:,.0f}")
+        c = by_csv[("start", name)]
+        assert float(c["spl"]) == pytest.approx(spl, abs=1e-12)
+        assert (float(c["bytes_down"]), float(c["bytes_up"])) == (down, up)
+        if name == "wo_merge":
+            assert down == up == 0
+    # The sweeps ran together, with the rows each would give alone.
+    for name in ("text", "sparse"):
+        cfg = next(
+            c for c, db in forms_sweeps(out, str(scene_dir), 2, ["start"]) if db == dbs[name]
+        )
+        alone = tmp_path / f"alone_{name}.sqlite"
+        run_sweep(cfg, alone, "serial", progress=False)
+        assert strip(load_rows(alone)) == strip(load_rows(dbs[name]))
+    # A rerun resumes: nothing to run, the same table.
+    before = (out / "forms.md").read_text()
+    assert_ok(run(*args, "start", "--out", out, "--executor", "serial", "--no-progress"))
+    assert (out / "forms.md").read_text() == before
+
+
+@pytest.mark.parametrize(
+    ("over", "fragments"),
+    [
+        (["--targets", "0"], ["'targets'", ">= 1"]),
+        (["--targets", "5000"], ["asks for 5000 targets"]),
+        (["--forms", "sparse,bogus"], ["unknown answer_form 'bogus'", "known: sparse"]),
+        (["--forms", "text,text"], ["'text' is listed twice"]),
+        (["--forms", "sparse,,text"], ["--forms must be names"]),
+        (["--scenarios", "nowhere"], ["unknown scenario 'nowhere'"]),
+        (["--scene", "house:x"], ["house:SEED"]),
+        (["--executor", "nope"], ["unknown executor 'nope'"]),
+        (["--workers", "0"], ["--workers must be >= 1"]),
+    ],
+)
+def test_bad_forms_options_give_one_error_and_write_nothing(
+    scene_dir: Path, tmp_path: Path, over: list[str], fragments: list[str]
+) -> None:
+    out = tmp_path / "never"
+    opts = {"--scene": str(scene_dir), "--targets": "2", "--scenarios": "start"}
+    opts.update({"--executor": "serial", **dict(zip(over[::2], over[1::2]))})
+    res = run("applications", "forms", *[x for kv in opts.items() for x in kv], "--out", out)
+    assert_error(res, *fragments, absent=(out,))

@@ -3,8 +3,9 @@
 Bad input gives one line ``error: ...`` on stderr and exit status 1; nothing half-written.
 
 One module per command group: ``scene``, ``episode``, ``head`` (and ``retrieval``),
-``history`` (and ``localizer-eval``), ``proxy``, ``dataset``, ``sweep`` (and ``report``,
-``reproduce``, ``bench``, ``demo``); ``common`` holds the root ``app`` and the shared parsers.
+``history`` (and ``localizer-eval``), ``proxy``, ``dataset``, ``applications``, ``sweep``
+(and ``report``, ``reproduce``, ``bench``, ``demo``); ``common`` holds the root ``app`` and
+the shared parsers.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import typer
 # Importing a command module registers its top-level commands on ``app`` (in this order:
 # retrieval, localizer-eval, sweep, ...); the groups follow, in the order of ``--help``.
 from connav.cli import (  # noqa: F401 (sweep: registers)
+    applications,
     dataset,
     episode,
     head,
@@ -33,6 +35,7 @@ app.add_typer(head.head_app, name="head")
 app.add_typer(history.history_app, name="history")
 app.add_typer(proxy.proxy_app, name="proxy")
 app.add_typer(dataset.dataset_app, name="dataset")
+app.add_typer(applications.applications_app, name="applications")
 
 __all__ = ["app", "main", "parse_pose", "parse_seeds"]
 

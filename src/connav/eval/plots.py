@@ -85,3 +85,51 @@ def episode_outcome_figure(outcome: Any, target_world_xy: np.ndarray) -> Figure:
         f"SPL {m.spl:.2f}",
         getattr(getattr(st, "coverage", None), "swept", None),
     )
+
+
+def spl_bytes_figure(summary: Sequence[Mapping[str, Any]], floor: str = "wo_merge") -> Figure:
+    """Mean SPL against mean bytes down per episode (log x axis), one panel per scenario (in
+    the order first met), one point per configuration with its 95 % interval as a bar and its
+    name beside it; ``floor`` (no teacher, no bytes) is a dashed line with its interval as a
+    band. ``summary`` rows: ``scenario``, ``config``, ``spl``, ``spl_ci_low``,
+    ``spl_ci_high``, ``bytes_down`` (as :func:`connav.eval.applications.forms_summary`)."""
+    scenarios = list(dict.fromkeys(str(r["scenario"]) for r in summary))
+    n = max(1, len(scenarios))
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.0), squeeze=False, sharey=True)
+    cmap = plt.get_cmap("viridis")
+    configs = list(dict.fromkeys(str(r["config"]) for r in summary if r["config"] != floor))
+    for ax, scenario in zip(axes[0], scenarios):
+        rows = [r for r in summary if r["scenario"] == scenario]
+        for r in rows:
+            spl, lo, hi = float(r["spl"]), float(r["spl_ci_low"]), float(r["spl_ci_high"])
+            if r["config"] == floor:
+                ax.axhline(
+                    spl,
+                    color="0.45",
+                    linestyle="--",
+                    linewidth=1.4,
+                    label=f"{floor} (no teacher, 0 bytes)",
+                )
+                ax.axhspan(lo, hi, color="0.45", alpha=0.12, linewidth=0)
+                continue
+            i = configs.index(str(r["config"]))
+            colour = cmap(i / max(1, len(configs) - 1) * 0.9)
+            x = max(float(r["bytes_down"]), 1.0)  # a log axis has no 0
+            ax.errorbar([x], [spl], yerr=[[spl - lo], [hi - spl]], fmt="o", color=colour, capsize=4)
+            ax.annotate(
+                str(r["config"]),
+                (x, spl),
+                textcoords="offset points",
+                xytext=(6, 4),
+                fontsize=8,
+                color=colour,
+            )
+        ax.set_xscale("log")
+        ax.set_title(f"scenario {scenario}")
+        ax.set_xlabel("bytes down per episode (mean, log scale)")
+        ax.set_ylabel("SPL (mean, 95 % bootstrap interval)")
+        ax.grid(alpha=0.3, which="both")
+        if ax.get_lines():
+            ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig

@@ -19,13 +19,16 @@ module runs a sweep (:func:`run_sweep`) and re-exports the public names, so
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from connav.errors import ConnavError
 from connav.eval.sweep.config import (
     PRESETS,
     SweepConfig,
@@ -49,6 +52,7 @@ from connav.eval.sweep.executors import (
 from connav.eval.sweep.store import (
     SCHEMA_VERSION,
     ResultStore,
+    _first_difference,
     code_version,
     load_meta,
     load_rows,
@@ -59,6 +63,7 @@ from connav.eval.sweep.tasks import (
     ScenePlan,
     Task,
     expand_tasks,
+    group_of,
     group_tasks,
     resolve,
 )
@@ -89,6 +94,7 @@ __all__ = [
     "remote_teacher",
     "resolve",
     "run_sweep",
+    "run_sweeps",
     "sweep_from_dict",
     "sweep_to_dict",
     "validate",
@@ -129,26 +135,79 @@ def run_sweep(
     the scenes reach them through Ray's object store. Raises ``ConnavError`` for a refused
     config or database (nothing written) and for a failed episode (the rows committed
     before it stay; ``resume=True`` goes on from them)."""
+    return run_sweeps([(cfg, db)], executor, workers, address, resume, progress)[0]
+
+
+# What the sweeps that run_sweeps runs together may differ in (the rest is the shared grid).
+_OWN_FIELDS = ("methods", "p_errors", "answer_form")
+
+
+def run_sweeps(
+    sweeps: Sequence[tuple[SweepConfig, str | Path]],
+    executor: str = "serial",
+    workers: int | None = None,
+    address: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> list[SweepSummary]:
+    """Several sweeps of one grid run together, each into its own database, as
+    :func:`run_sweep` runs each (the same checks first, the same rows): sweeps that differ
+    only in ``methods``, ``p_errors`` and ``answer_form`` — e.g. one per answer form, since
+    a store holds one form — so one worker runs every sweep's episodes of a (scene,
+    scenario, target, seed) in one go and its teacher side is built once for all of them.
+    An episode that several sweeps share (the same task: e.g. ``wo_merge`` in each) runs
+    once and its row goes to each of their databases. Every config and database is checked
+    before anything is written; one summary per sweep, in order."""
     t0 = time.perf_counter()
-    dbp = Path(db)
+    if not sweeps:
+        raise ConnavError("no sweeps to run")
     check_executor(executor, workers, address)
-    plans, tasks = resolve(cfg)
-    done = ResultStore.check(dbp, cfg, resume)
-    todo = [t for t in tasks if t.key() not in done]
-    skipped = len(tasks) - len(todo)
-    groups = group_tasks(todo)
+    base = sweeps[0][0]
+    paths = [Path(db) for _, db in sweeps]
+    for i, (cfg, _) in enumerate(sweeps[1:], start=2):
+        same = dataclasses.replace(cfg, **{f: getattr(base, f) for f in _OWN_FIELDS})
+        if same != base:
+            diff = _first_difference(sweep_to_dict(same), sweep_to_dict(base))
+            raise ConnavError(
+                f"sweep {i} differs from sweep 1 in field '{diff}'; sweeps run together may "
+                f"differ only in {', '.join(_OWN_FIELDS)}"
+            )
+    for i, path in enumerate(paths):
+        if any(path.resolve() == q.resolve() for q in paths[:i]):
+            raise ConnavError(f"--db {path} is given to two sweeps")
+    resolved = [resolve(cfg) for cfg, _ in sweeps]
+    plans = resolved[0][0]
+    dones = [ResultStore.check(p, cfg, resume) for (cfg, _), p in zip(sweeps, paths)]
+    todos = [[t for t in tasks if t.key() not in done] for (_, tasks), done in zip(resolved, dones)]
+    owners: dict[Task, list[int]] = {}  # each task once, with the sweeps whose it is
+    by_group: dict[tuple[str, str, int, int], list[Task]] = {}
+    for i, todo in enumerate(todos):
+        for t in todo:
+            if t not in owners:
+                owners[t] = []
+                by_group.setdefault(group_of(t), []).append(t)
+            owners[t].append(i)
+    groups = list(by_group.values())
     n_workers = 1 if executor == "serial" else workers or os.cpu_count() or 1
     # Everything is checked: from here on files are written.
-    for p in plans:
-        if p.generated:
-            p.scene.save(p.folder)
-            p.scene = Scene.load(p.folder)  # what every executor runs on
-            p.generated = False
-    store = ResultStore.open(dbp, cfg, executor, n_workers, len(todo))
+    for plan in plans:
+        if plan.generated:
+            plan.scene.save(plan.folder)
+            plan.scene = Scene.load(plan.folder)  # what every executor runs on
+            plan.generated = False
+    stores: list[ResultStore] = []
+    try:
+        for (cfg, _), path, todo in zip(sweeps, paths, todos):
+            stores.append(ResultStore.open(path, cfg, executor, n_workers, len(todo)))
+    except BaseException:
+        for store in stores:
+            store.close()
+        raise
     from tqdm import tqdm
 
+    skipped = sum(len(tasks) - len(todo) for (_, tasks), todo in zip(resolved, todos))
     bar = tqdm(
-        total=len(tasks),
+        total=len(owners) + skipped,
         initial=skipped,
         unit="ep",
         desc="sweep",
@@ -157,18 +216,24 @@ def run_sweep(
         dynamic_ncols=True,
         smoothing=0.05,
     )
-    ran = 0
+    ran = [0] * len(sweeps)
 
     def on_row(task: Task, row: dict[str, Any]) -> None:
-        nonlocal ran
-        store.insert(task, row)
-        ran += 1
+        for i in owners[task]:
+            stores[i].insert(task, row)
+            ran[i] += 1
         bar.update(1)
 
     try:
-        run_groups(executor, groups, plans, settings_of(cfg), workers, address, on_row)
+        run_groups(executor, groups, plans, settings_of(base), workers, address, on_row)
     finally:
         bar.close()
-        store.close()
-    lost = sum(len(p.undetectable) for p in plans)
-    return SweepSummary(dbp, len(tasks), skipped, ran, time.perf_counter() - t0, lost)
+        for store in stores:
+            store.close()
+    wall = time.perf_counter() - t0
+    return [
+        SweepSummary(
+            path, len(tasks), len(tasks) - len(todo), n, wall, sum(len(q.undetectable) for q in pl)
+        )
+        for path, (pl, tasks), todo, n in zip(paths, resolved, todos, ran)
+    ]
