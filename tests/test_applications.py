@@ -313,3 +313,13 @@ def test_bad_forms_options_give_one_error_and_write_nothing(
     opts.update({"--executor": "serial", **dict(zip(over[::2], over[1::2]))})
     res = run("applications", "forms", *[x for kv in opts.items() for x in kv], "--out", out)
     assert_error(res, *fragments, absent=(out,))
+
+
+def test_a_report_names_the_form_of_its_rows() -> None:
+    from connav.eval.report import _label_order, config_label
+
+    row = {"method": "proposed", "localizer": "synthetic", "p_e": 0.0}
+    assert config_label(row) == "proposed P^E 0"
+    assert config_label({**row, "answer_form": "text"}) == "proposed P^E 0 (text)"
+    labels = {"wo_merge", "proposed P^E 0.2 (text)", "proposed P^E 0 (text)"}
+    assert _label_order(labels) == ["proposed P^E 0 (text)", "proposed P^E 0.2 (text)", "wo_merge"]

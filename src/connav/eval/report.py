@@ -1,7 +1,8 @@
 """``connav report``: a results store → the paper's figure, a summary table and an HTML page.
 
 Configurations are labelled ``proposed P^E 0.2`` (synthetic localiser), ``proposed
-(learned)``, ``wo_merge`` and ``frontier``, prefixed ``paper: `` for the paper's student (rows
+(learned)``, ``wo_merge`` and ``frontier`` (``proposed`` of another answer form than sparse
+ends with it: ``proposed P^E 0 (text)``), prefixed ``paper: `` for the paper's student (rows
 whose ``student`` is ``paper``), whose curves get panels of their own. The summary gives, per (scenario,
 configuration): episodes, success rate, mean SPL with a percentile-bootstrap 95 % interval
 (2,000 resamples of the episodes, seeded, so a report is reproducible byte for byte), mean
@@ -49,9 +50,11 @@ def config_label(row: dict[str, Any]) -> str:
     prefix = PAPER_PREFIX if row.get("student") == "paper" else ""
     if row["method"] != "proposed":
         return prefix + str(row["method"])
+    # A form other than sparse (docs/applications.md) is named: "proposed P^E 0 (text)".
+    form = f" ({row['answer_form']})" if row.get("answer_form") else ""
     if row.get("localizer") == "learned":
-        return prefix + "proposed (learned)"
-    return prefix + f"proposed P^E {float(row['p_e']):g}"
+        return prefix + "proposed (learned)" + form
+    return prefix + f"proposed P^E {float(row['p_e']):g}" + form
 
 
 def _label_order(labels: set[str]) -> list[str]:
@@ -59,7 +62,7 @@ def _label_order(labels: set[str]) -> list[str]:
         paper = int(lab.startswith(PAPER_PREFIX))
         base = lab.removeprefix(PAPER_PREFIX)
         if base.startswith("proposed P^E "):
-            return (paper, 0, float(base.split()[-1]), lab)
+            return (paper, 0, float(base.split()[2]), lab)
         if base.startswith("proposed"):
             return (paper, 1, 0.0, lab)
         return (paper, 2, 0.0 if base == "wo_merge" else 1.0, lab)
