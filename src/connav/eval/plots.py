@@ -89,9 +89,8 @@ def episode_outcome_figure(outcome: Any, target_world_xy: np.ndarray) -> Figure:
 
 def spl_bytes_figure(summary: Sequence[Mapping[str, Any]], floor: str = "wo_merge") -> Figure:
     """Mean SPL against mean bytes down per episode (log x axis), one panel per scenario (in
-    the order first met), one point per configuration with its 95 % interval as a bar and its
-    name beside it; ``floor`` (no teacher, no bytes) is a dashed line with its interval as a
-    band. ``summary`` rows: ``scenario``, ``config``, ``spl``, ``spl_ci_low``,
+    the order first met), one point per configuration with its 95 % interval as a bar (a legend names them);
+    ``floor`` (no teacher, no bytes) is a dashed line with its interval as a band. ``summary`` rows: ``scenario``, ``config``, ``spl``, ``spl_ci_low``,
     ``spl_ci_high``, ``bytes_down`` (as :func:`connav.eval.applications.forms_summary`)."""
     scenarios = list(dict.fromkeys(str(r["scenario"]) for r in summary))
     n = max(1, len(scenarios))
@@ -113,16 +112,17 @@ def spl_bytes_figure(summary: Sequence[Mapping[str, Any]], floor: str = "wo_merg
                 ax.axhspan(lo, hi, color="0.45", alpha=0.12, linewidth=0)
                 continue
             i = configs.index(str(r["config"]))
-            colour = cmap(i / max(1, len(configs) - 1) * 0.9)
+            colour = cmap(i / max(1, len(configs) - 1) * 0.8)
             x = max(float(r["bytes_down"]), 1.0)  # a log axis has no 0
-            ax.errorbar([x], [spl], yerr=[[spl - lo], [hi - spl]], fmt="o", color=colour, capsize=4)
-            ax.annotate(
-                str(r["config"]),
-                (x, spl),
-                textcoords="offset points",
-                xytext=(6, 4),
-                fontsize=8,
+            marker = "osD^v<>p"[i % 8]  # neighbours differ in shape as well as colour
+            ax.errorbar(
+                [x],
+                [spl],
+                yerr=[[spl - lo], [hi - spl]],
+                fmt=marker,
                 color=colour,
+                capsize=4,
+                label=str(r["config"]),
             )
         ax.set_xscale("log")
         ax.set_title(f"scenario {scenario}")
@@ -130,6 +130,6 @@ def spl_bytes_figure(summary: Sequence[Mapping[str, Any]], floor: str = "wo_merg
         ax.set_ylabel("SPL (mean, 95 % bootstrap interval)")
         ax.grid(alpha=0.3, which="both")
         if ax.get_lines():
-            ax.legend(fontsize=7, loc="lower right")
+            ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     return fig
