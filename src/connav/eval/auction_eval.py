@@ -127,7 +127,11 @@ def auction_markdown(table: Sequence[Mapping[str, Any]]) -> str:
 
 
 def experiment_configs(
-    scene: str, targets: int, teachers: int, scenarios: tuple[str, ...]
+    scene: str,
+    targets: int,
+    teachers: int,
+    scenarios: tuple[str, ...],
+    scene_cache: str = "out/scenes",
 ) -> dict[str, SweepConfig]:
     """The sweeps of the experiment, by database name: ``auction`` and ``random`` (``proposed``
     with ``teachers`` teachers at P^E 0) and ``single`` (``proposed`` with its own teacher
@@ -141,6 +145,7 @@ def experiment_configs(
         methods=("proposed",),
         p_errors=(0.0,),
         targets=targets,
+        scene_cache=scene_cache,
     )
     return {
         "auction": dataclasses.replace(base, teachers=teachers, teacher_choice="auction"),

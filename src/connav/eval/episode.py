@@ -38,7 +38,7 @@ from connav.transfer.localizers import (
 )
 from connav.transfer.network import RemoteTeacher, ZmqTransport
 from connav.transfer.proxy import StudentProxy
-from connav.transfer.transport import InProcessTransport, TeacherClient
+from connav.transfer.transport import InProcessTransport, TeacherClient, parse_answer_form
 from connav.world.scene import Scene
 from connav.world.sim import IndoorSim, Observation, RenderCache
 from connav.world.targets import target_images
@@ -53,8 +53,10 @@ MAX_TEACHERS = 16
 class TransferConfig:
     """How ``proposed`` talks to its teacher: the localiser, its error rate P^E, the
     teacher's camera (its history is recorded at ``teacher_camera_px``), how many cells the
-    proxy sends, and how many of the localiser's hypotheses come back to be merged (the
-    paper's top N = 5)."""
+    proxy sends, how many of the localiser's hypotheses come back to be merged (the
+    paper's top N = 5), and the form the teacher's map is asked in (``answer_form``, one of
+    ``connav.transfer.transport.ANSWER_FORMS``: ``sparse`` is the version-1 query,
+    ``docs/applications.md`` the others)."""
 
     localizer: str = "synthetic"
     p_error: float = 0.0
@@ -68,8 +70,10 @@ class TransferConfig:
     teachers: int = 1
     choice: str = "auction"
     auction_deadline_s: float = 2.0
+    answer_form: str = "sparse"  # how the teacher's map comes (transport.ANSWER_FORMS)
 
     def __post_init__(self) -> None:
+        parse_answer_form(self.answer_form)  # refuses an unknown form, naming the known
         if isinstance(self.teachers, bool) or not isinstance(self.teachers, int):
             raise ConnavError(f"teachers must be an integer, got {self.teachers!r}")
         if not 1 <= self.teachers <= MAX_TEACHERS:
@@ -127,6 +131,8 @@ class EpisodeOutcome:
     teachers: int = 1
     teacher_choice: str | None = None
     chosen_own: bool | None = None
+    answer_form: str = "sparse"  # TransferConfig.answer_form of a proposed episode
+    teacher_text: str | None = None  # form text: the teacher's answer in words
 
     def record(self) -> dict[str, Any]:
         rec: dict[str, Any] = {
@@ -167,6 +173,10 @@ class EpisodeOutcome:
             errors = self.trace.transfer_errors
             rec["teacher"] = self.teacher
             rec["transfer_error"] = errors[0][:300] if errors else None
+        if self.answer_form != "sparse":  # only then: the rows of sparse keep their fields
+            rec["answer_form"] = self.answer_form
+        if self.answer_form == "text":
+            rec["teacher_text"] = self.teacher_text
         return rec
 
 
@@ -370,6 +380,7 @@ class EpisodeRunner:
             rng,
             client,
             None if self._view_codes is None else self._view_codes.setdefault(acfg.cell_head, {}),
+            tcfg.answer_form,
         )
         try:
             trace = student.run(target_id, first)
@@ -430,6 +441,8 @@ class EpisodeRunner:
             len(clients) if clients else 1,
             tcfg.choice if len(clients) > 1 else None,
             None if chosen is None or len(clients) < 2 or own < 0 else chosen == own,
+            tcfg.answer_form if method == "proposed" else "sparse",
+            student.teacher_text,
         )
 
     def teacher_episodes(self, episode: Episode, n: int) -> tuple[list[Episode], int]:

@@ -116,6 +116,7 @@ class _Worker:
                 hypotheses=self.settings.hypotheses,
                 teachers=self.settings.teachers,
                 choice=self.settings.teacher_choice,
+                answer_form=task.answer_form,
             )
         return runner.run(
             task.target,
