@@ -141,6 +141,15 @@ def house() -> World:
     )
 
 
+@pytest.fixture(scope="session")
+def house_dir(house: World, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """House 0 saved as a scene folder (``house0`` in a folder of its own). Treat as
+    read-only; a test may write beside it (in its parent) under a name of its own."""
+    out = tmp_path_factory.mktemp("house") / "house0"
+    house.scene.save(out)
+    return out
+
+
 def read_pgm(path: Path) -> np.ndarray:
     """A binary PGM (P5, maxval 255) as ``(rows, cols)`` uint8, row 0 the file's first."""
     data = path.read_bytes()

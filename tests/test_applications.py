@@ -229,13 +229,6 @@ def test_a_database_of_one_form_refuses_another(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- the command
 
 
-@pytest.fixture(scope="module")
-def scene_dir(house, tmp_path_factory: pytest.TempPathFactory) -> Path:  # type: ignore[no-untyped-def]
-    out = tmp_path_factory.mktemp("forms") / "house0"
-    house.scene.save(out)
-    return out
-
-
 def _table(md: str) -> dict[tuple[str, str], list[str]]:
     cells = {}
     for line in md.splitlines()[2:]:
@@ -244,9 +237,9 @@ def _table(md: str) -> dict[tuple[str, str], list[str]]:
     return cells
 
 
-def test_the_forms_command_writes_the_rows_means(scene_dir: Path, tmp_path: Path) -> None:
+def test_the_forms_command_writes_the_rows_means(house_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "forms"
-    args = ["applications", "forms", "--scene", scene_dir, "--targets", 2, "--scenarios"]
+    args = ["applications", "forms", "--scene", house_dir, "--targets", 2, "--scenarios"]
     res = run(*args, "start", "--out", out, "--executor", "serial", "--no-progress")
     assert_ok(res)
     dbs = {f: out / f"{f}.sqlite" for f in (*FORMS, "wo_merge")}
@@ -280,7 +273,7 @@ def test_the_forms_command_writes_the_rows_means(scene_dir: Path, tmp_path: Path
     # The sweeps ran together, with the rows each would give alone.
     for name in ("text", "sparse"):
         cfg = next(
-            c for c, db in forms_sweeps(out, str(scene_dir), 2, ["start"]) if db == dbs[name]
+            c for c, db in forms_sweeps(out, str(house_dir), 2, ["start"]) if db == dbs[name]
         )
         alone = tmp_path / f"alone_{name}.sqlite"
         run_sweep(cfg, alone, "serial", progress=False)
@@ -306,10 +299,10 @@ def test_the_forms_command_writes_the_rows_means(scene_dir: Path, tmp_path: Path
     ],
 )
 def test_bad_forms_options_give_one_error_and_write_nothing(
-    scene_dir: Path, tmp_path: Path, over: list[str], fragments: list[str]
+    house_dir: Path, tmp_path: Path, over: list[str], fragments: list[str]
 ) -> None:
     out = tmp_path / "never"
-    opts = {"--scene": str(scene_dir), "--targets": "2", "--scenarios": "start"}
+    opts = {"--scene": str(house_dir), "--targets": "2", "--scenarios": "start"}
     opts.update({"--executor": "serial", **dict(zip(over[::2], over[1::2]))})
     res = run("applications", "forms", *[x for kv in opts.items() for x in kv], "--out", out)
     assert_error(res, *fragments, absent=(out,))
@@ -325,13 +318,13 @@ def test_a_report_names_the_form_of_its_rows() -> None:
     assert _label_order(labels) == ["proposed P^E 0 (text)", "proposed P^E 0.2 (text)", "wo_merge"]
 
 
-def test_the_auction_command_writes_the_table_of_its_rows(scene_dir: Path, tmp_path: Path) -> None:
+def test_the_auction_command_writes_the_table_of_its_rows(house_dir: Path, tmp_path: Path) -> None:
     """Two targets, one scenario, two teachers: three databases; the table is the one the
     rows give (computed again here from the databases), and a rerun resumes."""
     from connav.eval.auction_eval import auction_markdown, auction_table, experiment_rows
 
     out = tmp_path / "auction"
-    args = ["applications", "auction", "--scene", scene_dir, "--targets", 2, "--scenarios"]
+    args = ["applications", "auction", "--scene", house_dir, "--targets", 2, "--scenarios"]
     res = run(*args, "start_goal", "--teachers", 2, "--out", out, "--executor", "serial",
               "--no-progress")  # fmt: skip
     assert_ok(res)
@@ -357,10 +350,10 @@ def test_the_auction_command_writes_the_table_of_its_rows(scene_dir: Path, tmp_p
     ],
 )
 def test_bad_auction_options_give_one_error_and_write_nothing(
-    scene_dir: Path, tmp_path: Path, over: list[str], fragments: list[str]
+    house_dir: Path, tmp_path: Path, over: list[str], fragments: list[str]
 ) -> None:
     out = tmp_path / "never"
-    opts = {"--scene": str(scene_dir), "--targets": "2", "--scenarios": "start"}
+    opts = {"--scene": str(house_dir), "--targets": "2", "--scenarios": "start"}
     opts.update({"--executor": "serial", **dict(zip(over[::2], over[1::2]))})
     res = run("applications", "auction", *[x for kv in opts.items() for x in kv], "--out", out)
     assert_error(res, *fragments, absent=(out,))

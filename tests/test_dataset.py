@@ -183,13 +183,6 @@ def test_the_hand_written_file_resolves_to_sweep_tasks(tiny_dir: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def house_dir(house, tmp_path_factory: pytest.TempPathFactory) -> Path:  # type: ignore[no-untyped-def]
-    out = tmp_path_factory.mktemp("house") / "house0"
-    house.scene.save(out)
-    return out
-
-
-@pytest.fixture(scope="module")
 def exported(house_dir: Path) -> Path:
     """House 0's first 2 targets, both scenarios, seed 0, exported by the command."""
     out = house_dir.parent / "data" / "house0.json.gz"

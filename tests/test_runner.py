@@ -125,17 +125,10 @@ def count(db: Path) -> int:
 
 
 @pytest.fixture(scope="module")
-def scene_dir(house, tmp_path_factory: pytest.TempPathFactory) -> Path:  # type: ignore[no-untyped-def]
-    out = tmp_path_factory.mktemp("sweep") / "house0"
-    house.scene.save(out)
-    return out
-
-
-@pytest.fixture(scope="module")
-def reference(scene_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def reference(house_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``GRID`` run serially, uninterrupted, in this process."""
     db = tmp_path_factory.mktemp("ref") / "ref.sqlite"
-    res = run_sweep(sweep_from_dict(grid(scene_dir)), db, "serial", progress=False)
+    res = run_sweep(sweep_from_dict(grid(house_dir)), db, "serial", progress=False)
     assert (res.tasks, res.skipped, res.ran) == (N_GRID, 0, N_GRID)
     return db
 
@@ -176,9 +169,9 @@ BROKEN = [
 
 @pytest.mark.parametrize(("override", "fragments"), BROKEN, ids=[str(b[0]) for b in BROKEN])
 def test_broken_config_is_refused_naming_the_field(
-    scene_dir: Path, tmp_path: Path, override: dict[str, Any], fragments: list[str]
+    house_dir: Path, tmp_path: Path, override: dict[str, Any], fragments: list[str]
 ) -> None:
-    cfg = write_yaml(tmp_path / "sweep.yaml", grid(scene_dir, **override))
+    cfg = write_yaml(tmp_path / "sweep.yaml", grid(house_dir, **override))
     db = tmp_path / "out" / "results.sqlite"
     assert_error(run("sweep", cfg, "--db", db), *fragments, absent=(db, db.parent))
 
@@ -195,9 +188,9 @@ def test_missing_scene_folder_is_refused(tmp_path: Path) -> None:
 
 
 def test_bad_command_lines_are_refused(
-    scene_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    house_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    cfg = write_yaml(tmp_path / "sweep.yaml", grid(scene_dir))
+    cfg = write_yaml(tmp_path / "sweep.yaml", grid(house_dir))
     db = tmp_path / "results.sqlite"
     assert_error(run("sweep", cfg), "--db", absent=(db,))
     assert_error(run("sweep", "--db", db), "CONFIG.yaml", absent=(db,))
@@ -220,8 +213,8 @@ def test_bad_command_lines_are_refused(
     )
 
 
-def test_foreign_files_are_refused_and_left_alone(scene_dir: Path, tmp_path: Path) -> None:
-    cfg = write_yaml(tmp_path / "sweep.yaml", grid(scene_dir))
+def test_foreign_files_are_refused_and_left_alone(house_dir: Path, tmp_path: Path) -> None:
+    cfg = write_yaml(tmp_path / "sweep.yaml", grid(house_dir))
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"not a database at all, just some bytes" * 100)
     other = tmp_path / "other.sqlite"
@@ -368,13 +361,13 @@ def test_store_round_trip_of_every_column(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_reference_rows_fill_every_column(reference: Path, scene_dir: Path) -> None:
+def test_reference_rows_fill_every_column(reference: Path, house_dir: Path) -> None:
     rows = load_rows(reference)
     assert len(rows) == N_GRID
     for r in rows:
         # Every column of the schema is filled, and only the later fields are in `extra`.
         assert set(r) == {*RECORD, *LATER, "scene", "run"}
-        assert r["scene"] == str(scene_dir) and r["run"] == 1
+        assert r["scene"] == str(house_dir) and r["run"] == 1
     assert {(r["method"], r["p_e"], r["localizer"]) for r in rows} == {
         ("frontier", None, None),
         ("wo_merge", None, None),
@@ -387,9 +380,9 @@ def test_reference_rows_fill_every_column(reference: Path, scene_dir: Path) -> N
 
 @pytest.mark.slow
 def test_sigkilled_sweep_resumes_to_the_uninterrupted_rows(
-    reference: Path, scene_dir: Path, tmp_path: Path
+    reference: Path, house_dir: Path, tmp_path: Path
 ) -> None:
-    cfg = write_yaml(tmp_path / "grid.yaml", grid(scene_dir))
+    cfg = write_yaml(tmp_path / "grid.yaml", grid(house_dir))
     db = tmp_path / "killed.sqlite"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "connav.cli", "sweep", str(cfg), "--db", str(db)]
@@ -461,9 +454,9 @@ def _running(pid: int) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_workers_end_with_a_killed_sweep(scene_dir: Path, tmp_path: Path) -> None:
+def test_workers_end_with_a_killed_sweep(house_dir: Path, tmp_path: Path) -> None:
     """SIGKILL of the sweep's own process (not its group): its worker processes end too."""
-    cfg = write_yaml(tmp_path / "grid.yaml", grid(scene_dir))
+    cfg = write_yaml(tmp_path / "grid.yaml", grid(house_dir))
     cmd = [sys.executable, "-m", "connav.cli", "sweep", str(cfg), "--db", str(tmp_path / "o.db")]
     proc = subprocess.Popen(
         [*cmd, "--executor", "process", "--workers", "2", "--no-progress"],
@@ -495,10 +488,10 @@ def test_workers_end_with_a_killed_sweep(scene_dir: Path, tmp_path: Path) -> Non
 
 @pytest.mark.slow
 def test_process_executor_gives_the_serial_rows(
-    reference: Path, scene_dir: Path, tmp_path: Path
+    reference: Path, house_dir: Path, tmp_path: Path
 ) -> None:
     db = tmp_path / "process.sqlite"
-    res = run_sweep(sweep_from_dict(grid(scene_dir)), db, "process", workers=2, progress=False)
+    res = run_sweep(sweep_from_dict(grid(house_dir)), db, "process", workers=2, progress=False)
     assert res.ran == N_GRID
     assert strip(load_rows(db)) == strip(load_rows(reference))
     with closing(sqlite3.connect(db)) as c:
@@ -507,12 +500,12 @@ def test_process_executor_gives_the_serial_rows(
 
 @pytest.mark.slow
 def test_ray_executor_gives_the_serial_rows(
-    reference: Path, scene_dir: Path, tmp_path: Path
+    reference: Path, house_dir: Path, tmp_path: Path
 ) -> None:
     ray = pytest.importorskip("ray")
     db = tmp_path / "ray.sqlite"
     try:
-        res = run_sweep(sweep_from_dict(grid(scene_dir)), db, "ray", workers=2, progress=False)
+        res = run_sweep(sweep_from_dict(grid(house_dir)), db, "ray", workers=2, progress=False)
     finally:
         ray.shutdown()  # run_sweep shuts down the local cluster it started; make sure
     assert res.ran == N_GRID
@@ -546,11 +539,11 @@ def test_generated_house_is_cached_once(tmp_path: Path) -> None:
 
 
 def test_an_episode_error_stops_the_sweep_keeping_the_rows_before(
-    scene_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    house_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from connav.eval import runner
 
-    cfg = sweep_from_dict(grid(scene_dir, methods=["frontier"], agent={"max_steps": 5}))
+    cfg = sweep_from_dict(grid(house_dir, methods=["frontier"], agent={"max_steps": 5}))
     real = runner._Worker.run
     calls: list[Task] = []
 
@@ -572,7 +565,7 @@ def test_an_episode_error_stops_the_sweep_keeping_the_rows_before(
 
 @pytest.mark.slow
 def test_a_failing_worker_process_gives_one_clear_error(
-    scene_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    house_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from connav.eval import runner
 
@@ -585,7 +578,7 @@ def test_a_failing_worker_process_gives_one_clear_error(
         return plans, tasks
 
     monkeypatch.setattr(runner, "resolve", resolve_then_lose_the_folder)
-    cfg = sweep_from_dict(grid(scene_dir, methods=["frontier"], agent={"max_steps": 5}))
+    cfg = sweep_from_dict(grid(house_dir, methods=["frontier"], agent={"max_steps": 5}))
     db = tmp_path / "r.sqlite"
     with pytest.raises(ConnavError, match=r"failed: ConnavError: scene folder not found: .*gone"):
         run_sweep(cfg, db, "process", workers=2, progress=False)
@@ -593,13 +586,13 @@ def test_a_failing_worker_process_gives_one_clear_error(
 
 
 def test_a_sweep_skips_the_targets_marked_undetectable_and_says_how_many(
-    scene_dir: Path, tmp_path: Path
+    house_dir: Path, tmp_path: Path
 ) -> None:
     import json
     import shutil
 
     folder = tmp_path / "marked"
-    shutil.copytree(scene_dir, folder)
+    shutil.copytree(house_dir, folder)
     meta = json.loads((folder / "scene.json").read_text())
     ids = sorted(o["id"] for o in meta["objects"] if o.get("is_target", True))[:2]
     for o in meta["objects"]:
