@@ -633,3 +633,17 @@ def test_a_batch_answers_each_form_as_one_request_does(proxy) -> None:  # type: 
         encode(ObjectMapQuery(4, code=code, form="text", view=encode_image(proxy.history.rgb[1]))),
     ]
     assert proxy.handle_many(requests) == [proxy.handle(r) for r in requests]
+
+
+def test_both_ends_refuse_a_form_that_is_not_a_map(proxy) -> None:  # type: ignore[no-untyped-def]
+    from connav.transfer.transport import InProcessTransport, TeacherClient
+
+    code = _code(proxy)
+    client = TeacherClient(InProcessTransport(proxy))
+    for form, k, what in (("text", None, "is not a map"), ("bogus", None, "is not a map"),
+                          ("dense", 3, "k goes only with the form 'peaks'")):  # fmt: skip
+        with pytest.raises(MessageError, match=what):
+            proxy.object_map(code, form, k)
+        with pytest.raises(ValueError, match=what):
+            client.object_map(code, form, k)
+    assert client.transport.bytes_up == 0  # refused before anything was sent

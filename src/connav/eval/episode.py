@@ -340,6 +340,7 @@ class EpisodeRunner:
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
         rng = np.random.default_rng([seed, target_id, 7])
         remotes: list[ZmqTransport] = []
+        endpoints: list[RemoteTeacher] = []
         tcfg = transfer or TransferConfig()
         clients: list[TeacherClient] = []
         drives: list[np.ndarray | None] = []  # each teacher's drive (world): its map's frame
@@ -352,10 +353,10 @@ class EpisodeRunner:
                     clients.append(TeacherClient(InProcessTransport(proxy)))
                     drives.append(ep.teacher_path)
             else:
-                many = [teacher] if isinstance(teacher, RemoteTeacher) else list(teacher)
-                if not many:
+                endpoints = [teacher] if isinstance(teacher, RemoteTeacher) else list(teacher)
+                if not endpoints:
                     raise ConnavError("no remote teacher given")
-                remotes = [t.connect() for t in many]
+                remotes = [t.connect() for t in endpoints]
                 clients = [TeacherClient(r) for r in remotes]
                 # One remote teacher is the episode's own (its drive gives the record's map
                 # error); of several, which one is not known here.
@@ -414,10 +415,8 @@ class EpisodeRunner:
         if top0 is not None and top0.max() > 0:
             best = _best_xy(top0, student.grid)
             f_err = float(np.hypot(*(episode.student_start.apply(best) - centre)))
-        endpoint = None  # the remote teacher asked: the chosen one, else the first
-        if method == "proposed" and teacher is not None:
-            many = [teacher] if isinstance(teacher, RemoteTeacher) else list(teacher)
-            endpoint = many[chosen if chosen is not None else 0].endpoint
+        # The remote teacher asked: the chosen one, else the first.
+        endpoint = endpoints[chosen or 0].endpoint if endpoints else None
         entered, nearest = _approach(self.sim, self.scene, target_id, episode, trace)
         return EpisodeOutcome(
             episode,

@@ -70,6 +70,17 @@ class MessageError(ConnavError):
     """A message that does not decode or does not follow the schema."""
 
 
+def map_form_problem(form: str, k: int | None) -> str | None:
+    """What is wrong with asking for the object map in ``form`` with ``k`` (None: nothing):
+    the forms that answer with a map, and ``k`` with ``peaks`` only. The ``text`` form is
+    not a map. Both ends check it: the student before it asks, the proxy when called."""
+    if form not in MAP_FORMS or form == "text":
+        return f"object-map form {form!r} is not a map (sparse, dense, peaks)"
+    if k is not None and form != "peaks":
+        return f"k goes only with the form 'peaks', not {form!r}"
+    return None
+
+
 @dataclass(frozen=True)
 class ObjectMapQuery:
     """``form`` None asks for today's sparse map and keeps the message version 1; any form

@@ -49,7 +49,6 @@ from connav.transfer import verbal
 from connav.transfer.images import MAX_IMAGE_SIDE_PX, ImageError, decode_image, encode_image
 from connav.transfer.localizers import LocalizeResult
 from connav.transfer.messages import (
-    MAP_FORMS,
     MAX_PEAKS,
     BidQuery,
     BidReply,
@@ -63,6 +62,7 @@ from connav.transfer.messages import (
     TextReply,
     decode,
     encode,
+    map_form_problem,
 )
 
 # The image codec lives in connav.transfer.images; named here too.
@@ -231,10 +231,9 @@ class StudentProxy:
         probability, below 0.5 too, at most ``codec.MAX_SENT``, the best kept) or ``peaks``
         (the ``k`` best peaks at least :data:`PEAK_SEPARATION_M` apart, p ≥ 0.5). The
         ``text`` form is :meth:`describe`."""
-        if form not in MAP_FORMS or form == "text":
-            raise MessageError(f"object-map form {form!r} is not a map (sparse, dense, peaks)")
-        if k is not None and form != "peaks":
-            raise MessageError(f"k goes only with the form 'peaks', not {form!r}")
+        problem = map_form_problem(form, k)
+        if problem is not None:
+            raise MessageError(problem)
         unit = self._unit_code(target_code)
         if form == "sparse":
             return self.answers.query(unit)

@@ -17,7 +17,6 @@ from connav.errors import ConnavError
 from connav.mapping.codec import SparseMap
 from connav.transfer.images import ImageEncoding
 from connav.transfer.messages import (
-    MAP_FORMS,
     MAX_PEAKS,
     BidQuery,
     BidReply,
@@ -29,6 +28,7 @@ from connav.transfer.messages import (
     TextReply,
     decode,
     encode,
+    map_form_problem,
 )
 from connav.transfer.proxy import StudentProxy
 
@@ -109,10 +109,9 @@ class TeacherClient:
         """The teacher's map of the target: ``sparse`` (the default, a version-1 query),
         ``dense`` or ``peaks`` (``k`` of them, default :data:`DEFAULT_PEAKS`); the ``text``
         form is :meth:`describe`."""
-        if form not in MAP_FORMS or form == "text":
-            raise ValueError(f"object_map takes the forms sparse, dense, peaks, not {form!r}")
-        if k is not None and form != "peaks":
-            raise ValueError(f"k goes only with the form 'peaks', not {form!r}")
+        problem = map_form_problem(form, k)
+        if problem is not None:
+            raise ValueError(problem)
         code = np.asarray(target_code)
         if form == "sparse":
             query = ObjectMapQuery(self._rid(), code=code)
