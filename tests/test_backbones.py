@@ -14,6 +14,7 @@ import torch
 
 from connav.errors import ConnavError
 from connav.perception import backbones as bb
+from connav.perception.lite0_forward import lite0_features
 
 SIDE = 128
 
@@ -105,6 +106,51 @@ def test_feature_map_spatial_size(effnet: bb.EfficientNetLite0, side: int, cells
     assert fmap.shape == (1, 1280, cells, cells)
     assert fmap.dtype == torch.float32
     fmap += 1.0  # a normal tensor, not an inference-mode one: in-place edits are allowed
+
+
+@pytest.mark.parametrize("side", [224, 128, 100, 77])
+def test_features_are_the_librarys_to_float_rounding(
+    effnet: bb.EfficientNetLite0, side: int
+) -> None:
+    """The inference forward with fewer passes (``lite0_forward``) against the library's own
+    ``extract_features`` on the same preprocessed input, at even sizes (asymmetric stride-2
+    padding) and odd ones (symmetric): the same shape, equal to float rounding (activations
+    reach 6; a wrong padding or a missed residual is off by far more)."""
+    rng = np.random.default_rng(side)
+    images = rng.integers(0, 256, (3, side, side, 3), dtype=np.uint8)
+    x = effnet._preprocess(images).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        ours = lite0_features(effnet.model, x)
+        theirs = effnet.model.extract_features(x)
+    assert ours.shape == theirs.shape
+    assert float((ours - theirs).abs().max()) < 2e-4
+    assert float(theirs.abs().max()) > 1.0
+    torch.testing.assert_close(effnet.feature_map(images), ours, rtol=0, atol=0)
+
+
+def test_training_mode_takes_the_librarys_forward(effnet: bb.EfficientNetLite0) -> None:
+    """With autograd on (fine-tuning), the features are the library's exactly and carry
+    gradients."""
+    images = _random_images(2, 64, seed=4)
+    x = effnet._preprocess(images)
+    effnet.model.requires_grad_(True)
+    try:
+        out = effnet._features(x)
+        assert out.requires_grad
+        with torch.no_grad():
+            ref = effnet.model.extract_features(x.contiguous(memory_format=torch.channels_last))
+        assert torch.equal(out.detach(), ref)
+    finally:
+        effnet.model.requires_grad_(False)
+
+
+def test_lite0_forward_refuses_other_variants(effnet: bb.EfficientNetLite0) -> None:
+    import copy
+
+    model = copy.deepcopy(effnet.model)
+    model._swish = torch.nn.SiLU()
+    with pytest.raises(ValueError, match="Lite variants only"):
+        lite0_features(model, torch.zeros(1, 3, 32, 32))
 
 
 def test_input_size_resizes_images() -> None:

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from connav.errors import ConnavError
+from connav.perception.lite0_forward import lite0_features
 from connav.perception.state_dicts import checked_state_dict, load_weights_file
 from connav.registry import Registry
 
@@ -282,9 +283,12 @@ class EfficientNetLite0(Backbone):
 
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         x = x.contiguous(memory_format=torch.channels_last)
-        # cast: the third-party model is untyped, nn.Module.__getattr__ hides the method.
-        out: torch.Tensor = cast(Any, self.model).extract_features(x)
-        return out
+        if self.model.training or torch.is_grad_enabled():
+            # Fine-tuning (PlaceNet): batch statistics and gradients, the library's forward.
+            out: torch.Tensor = cast(Any, self.model).extract_features(x)
+            return out
+        # Inference: the same features to float rounding, ~2x faster (lite0_forward).
+        return lite0_features(self.model, x)
 
     def logits(
         self, images: npt.NDArray[Any], *, batch_size: int | None = None
