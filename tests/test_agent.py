@@ -62,9 +62,10 @@ def test_object_map_views(runner: EpisodeRunner) -> None:
 
 
 def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-untyped-def]
-    """With the runner's view caches (renders by pose, codes by pixels; one torch thread, as
-    a sweep's workers run) an episode gives the record it gives without; run again, every
-    render and every view's code is a hit."""
+    """With the runner's view caches (renders by pose, codes by pixels, map updates by depth
+    image and pose; one torch thread, as a sweep's workers run) an episode gives the record it
+    gives without; run again, every render, every view's code and every map update is a
+    hit."""
     import torch
 
     before = torch.get_num_threads()
@@ -86,8 +87,12 @@ def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-unt
         renders = cached.sim.render_cache
         assert renders is not None and renders.hits > 0  # the episode's own revisits
         misses = renders.misses
+        memo = cached._depth_memo
+        assert memo is not None and memo.misses > 0
+        memo_misses = memo.misses
         records.append(cached.run(target, "start", "wo_merge", 1, cfg).record())
         assert renders.misses == misses  # the second run rendered nothing
+        assert memo.misses == memo_misses and memo.hits > 0  # nor updated a map from scratch
     finally:
         torch.set_num_threads(before)
     for r in records:
@@ -95,7 +100,7 @@ def test_shared_view_codes_change_nothing(house) -> None:  # type: ignore[no-unt
     assert records[0] == records[1] == records[2]
     assert calls == []  # the second run computed no code at all
     cached.forget_teachers()
-    assert cached._view_codes == {}
+    assert cached._view_codes == {} and len(memo) == 0
 
 
 def test_hypotheses_reach_the_localiser(runner: EpisodeRunner) -> None:

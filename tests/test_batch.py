@@ -13,7 +13,7 @@ pytestmark = pytest.mark.slow
 
 
 def _strip(rows: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "same_as_p_e")} for r in rows]
 
 
 def test_workers_and_resume_give_the_same_rows(house, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

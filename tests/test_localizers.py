@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from connav.errors import ConnavError
 from connav.geometry import SE2
@@ -109,3 +111,43 @@ def test_anchor_view_gives_a_right_answer_the_true_pose() -> None:
     assert top != truth and places.class_of(top) != k
     with pytest.raises(ConnavError, match="unknown anchor"):
         SyntheticLocalizer(places, 0.0, lambda _img: truth, np.random.default_rng(0), anchor="x")
+
+
+# ------------------------------------------------- the same answers at another P^E
+def test_same_answers_by_hand() -> None:
+    """An answer fails iff its draw is below P^E: draws 0.1 and 0.7 fail at P^E 0.2 only the
+    first, at 0.6 still the first, at 0.8 both."""
+    from connav.eval.episode import same_answers
+
+    draws = [0.1, 0.7]
+    assert same_answers(draws, 0.2, 0.6) and same_answers(draws, 0.6, 0.2)
+    assert not same_answers(draws, 0.6, 0.8)  # 0.7 fails at 0.8, not at 0.6
+    assert not same_answers(draws, 0.0, 0.2)  # 0.1 fails at 0.2, not at 0
+    assert same_answers([0.2], 0.0, 0.2)  # 0.2 < 0.2 is False: it fails at neither
+    assert same_answers([], 0.0, 1.0)  # no answer drew anything: the same episode
+
+
+@given(
+    st.lists(st.floats(0.0, 1.0, exclude_max=True), max_size=8),
+    st.floats(0.0, 1.0),
+    st.floats(0.0, 1.0),
+)
+def test_same_answers_is_the_same_fail_pattern(draws: list[float], a: float, b: float) -> None:
+    from connav.eval.episode import same_answers
+
+    assert same_answers(draws, a, b) == ([u < a for u in draws] == [u < b for u in draws])
+
+
+def test_the_draws_say_which_answers_failed() -> None:
+    """The localiser keeps each answer's uniform draw, and an answer's top class is wrong iff
+    its draw is below P^E; a novel answer draws nothing."""
+    traj = _trajectory()
+    places = PlaceClasses(traj)
+    current: dict[str, SE2 | None] = {"pose": None}
+    loc = SyntheticLocalizer(places, 0.5, lambda _img: current["pose"], np.random.default_rng(5))
+    assert loc.localize().novel and loc.draws == []
+    for p in traj[::3]:
+        current["pose"] = SE2(*p)
+        top = places.class_of(loc.localize().hypotheses[0].pose)
+        assert (top != places.class_of(current["pose"])) == (loc.draws[-1] < 0.5)
+    assert len(loc.draws) == len(traj[::3])

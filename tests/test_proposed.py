@@ -181,3 +181,33 @@ def test_bad_localize_config_is_refused() -> None:
     ):
         with pytest.raises(ConnavError, match="LocalizeConfig"):
             LocalizeConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_a_reused_p_e_episode_is_the_episode_run_there(house) -> None:  # type: ignore[no-untyped-def]
+    """``reuse_p_e``: every record equals a fresh runner's at the same P^E but for wall_s and
+    ``same_as_p_e``; P^E 1e-9 repeats P^E 0's episode (no draw lies in [0, 1e-9)), P^E 1
+    runs anew (every draw lies below 1)."""
+    agent = AgentConfig(max_steps=80)
+    target = house.scene.targets[1].id
+    pes = (0.0, 1e-9, 0.5, 1.0)
+    reusing = EpisodeRunner(house.scene, house.config, reuse_p_e=True)
+    fresh = EpisodeRunner(house.scene, house.config)
+    for pe in pes:
+        t = TransferConfig(p_error=pe, teacher_camera_px=128)
+        a = reusing.run(target, "start_goal", "proposed", 0, agent, transfer=t).record()
+        b = fresh.run(target, "start_goal", "proposed", 0, agent, transfer=t).record()
+        assert a.pop("same_as_p_e", None) is None or pe > 0
+        assert "same_as_p_e" not in b
+        assert {k: v for k, v in a.items() if k != "wall_s"} == {
+            k: v for k, v in b.items() if k != "wall_s"
+        }, pe
+    runs = reusing._p_e_runs
+    assert runs and all(len(draws) > 0 for _, draws, _ in runs)
+    tiny = TransferConfig(p_error=1e-9, teacher_camera_px=128)
+    again = reusing.run(target, "start_goal", "proposed", 0, agent, transfer=tiny)
+    assert again.same_as_p_e == 0.0
+    copied = len(pes) - len(runs)
+    assert copied >= 1 and [o.p_error for _, _, o in runs][:1] == [0.0]
+    assert 1.0 in [o.p_error for _, _, o in runs]  # P^E 1 failed every answer: run anew
+    reusing.forget_teachers()
+    assert not reusing._p_e_runs

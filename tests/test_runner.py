@@ -105,8 +105,11 @@ def write_yaml(path: Path, data: dict[str, Any]) -> Path:
 
 
 def strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows without what may differ between runs: wall time and the writing run."""
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "run")} for r in rows]
+    """Rows without what may differ between runs: wall time, the writing run, and whether a
+    P^E episode was copied from another P^E's run (a resumed sweep runs what it did not see
+    run; the rows are the same either way)."""
+    skip = ("wall_s", "run", "same_as_p_e")
+    return [{k: v for k, v in r.items() if k not in skip} for r in rows]
 
 
 def keys(rows: list[dict[str, Any]]) -> list[tuple[Any, ...]]:
@@ -365,9 +368,12 @@ def test_reference_rows_fill_every_column(reference: Path, house_dir: Path) -> N
     rows = load_rows(reference)
     assert len(rows) == N_GRID
     for r in rows:
-        # Every column of the schema is filled, and only the later fields are in `extra`.
-        assert set(r) == {*RECORD, *LATER, "scene", "run"}
+        # Every column of the schema is filled, and only the later fields are in `extra`:
+        # the named ones, and for a P^E episode copied from another P^E's run, that P^E.
+        assert set(r) - {"same_as_p_e"} == {*RECORD, *LATER, "scene", "run"}
         assert r["scene"] == str(house_dir) and r["run"] == 1
+        if "same_as_p_e" in r:
+            assert (r["method"], r["p_e"], r["same_as_p_e"]) == ("proposed", 1.0, 0.0)
     assert {(r["method"], r["p_e"], r["localizer"]) for r in rows} == {
         ("frontier", None, None),
         ("wo_merge", None, None),

@@ -38,6 +38,7 @@ from connav.config import WorldConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2, GridSpec, disk_cells
 from connav.mapping.codec import SparseMap
+from connav.mapping.memo import DepthMemo
 from connav.mapping.merge import align, merge_channels, student_from_teacher
 from connav.mapping.object_map import ObjectMap, ObjectMapConfig
 from connav.mapping.occupancy import OccupancyMap
@@ -165,11 +166,14 @@ class Student:
         teacher: TeacherClient | None = None,
         code_cache: dict[bytes, np.ndarray] | None = None,
         answer_form: str = "sparse",
+        depth_memo: DepthMemo | None = None,
     ) -> None:
         """``code_cache``: the CNN's codes of views already seen, by a hash of their pixels,
         shared with other students of the same house (exact with one torch thread: a view's
         code does not depend on the batch it is computed in, tested). ``answer_form``: the
-        form the teacher is asked to answer in (see the module docstring)."""
+        form the teacher is asked to answer in (see the module docstring). ``depth_memo``:
+        map updates of depth images seen before at the same pose, shared likewise (exact,
+        :mod:`connav.mapping.memo`)."""
         self._form = parse_answer_form(answer_form)  # refuses an unknown form, naming the known
         self.answer_form = answer_form
         if config.method not in _PLANNER_OF:
@@ -191,7 +195,8 @@ class Student:
         # inflated obstacle map quantises distances to walls as the world's grid does.
         n = 2 * int(round(half / res)) + 1
         self.grid = GridSpec(-half - res / 2, -half - res / 2, res, n, n)
-        self.occupancy = OccupancyMap(self.grid, world.camera)
+        self.depth_memo = depth_memo
+        self.occupancy = OccupancyMap(self.grid, world.camera, memo=depth_memo)
         self.object_map = ObjectMap(self.grid, world.camera, config.object_map)
         self.planner = make_planner(_PLANNER_OF[config.method])
         self.visited = np.zeros(self.grid.shape, dtype=bool)

@@ -39,6 +39,7 @@ from connav.agent import AgentConfig, EpisodeTrace, Student
 from connav.config import WorldConfig
 from connav.geometry import SE2, wrap_angle
 from connav.mapping.coverage import DetectorCoverage
+from connav.mapping.memo import DepthMemo
 from connav.mapping.merge import merge_channels
 from connav.perception.cellhead import CellMatcher
 from connav.planning.local_planner import MOVES, segment_clear
@@ -74,9 +75,19 @@ class SearchStudent(Student):
         teacher: TeacherClient | None = None,
         code_cache: dict[bytes, np.ndarray] | None = None,
         answer_form: str = "sparse",
+        depth_memo: DepthMemo | None = None,
     ) -> None:
         super().__init__(
-            sim, target_code, matcher, config, world, rng, teacher, code_cache, answer_form
+            sim,
+            target_code,
+            matcher,
+            config,
+            world,
+            rng,
+            teacher,
+            code_cache,
+            answer_form,
+            depth_memo,
         )
         self.rgb_views = 0  # views rendered so far (the localiser reads the latest of them)
         det = self.world.detector
@@ -85,6 +96,7 @@ class SearchStudent(Student):
             self.world.camera,
             det,
             floor_z_m=self.occupancy.config.obstacle_min_z_m,
+            memo=depth_memo,
         )
         cls = RandomViewpointPlanner if self.config.method == "frontier" else ViewpointPlanner
         self.search_planner = cls(det.range_m, det.fov_deg, self.config.search)

@@ -22,6 +22,7 @@ from connav.data.history import History, record_history
 from connav.errors import ConnavError
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
+from connav.mapping.memo import DepthMemo
 from connav.mapping.merge import merge_channels
 from connav.mapping.object_map import TEACHER_MAP_CONFIGS
 from connav.mapping.ros_maps import probability_to_ros, ros_map_files
@@ -133,6 +134,10 @@ class EpisodeOutcome:
     chosen_own: bool | None = None
     answer_form: str = "sparse"  # TransferConfig.answer_form of a proposed episode
     teacher_text: str | None = None  # form text: the teacher's answer in words
+    # EpisodeRunner(reuse_p_e=True): the P^E whose episode this one is, action for action
+    # (every synthetic answer fell the same way), copied rather than run again; its wall_s
+    # is that run's. None: this episode was run.
+    same_as_p_e: float | None = None
 
     def record(self) -> dict[str, Any]:
         rec: dict[str, Any] = {
@@ -177,7 +182,17 @@ class EpisodeOutcome:
             rec["answer_form"] = self.answer_form
         if self.answer_form == "text":
             rec["teacher_text"] = self.teacher_text
+        if self.same_as_p_e is not None:  # only then: a row that was run keeps its fields
+            rec["same_as_p_e"] = self.same_as_p_e
         return rec
+
+
+def same_answers(draws: Sequence[float], p_a: float, p_b: float) -> bool:
+    """Whether the synthetic localiser answers at P^E ``p_b`` exactly as it did at ``p_a``
+    the queries whose uniform draws were ``draws`` (the same stream at every P^E): an answer
+    fails iff its draw is below P^E, so none may lie in ``[min, max)`` of the two."""
+    lo, hi = min(p_a, p_b), max(p_a, p_b)
+    return not any(lo <= u < hi for u in draws)
 
 
 class EpisodeRunner:
@@ -189,10 +204,19 @@ class EpisodeRunner:
         config: WorldConfig | None = None,
         image_seed: int = 0,
         view_cache: bool = False,
+        reuse_p_e: bool = False,
     ):
         """``view_cache``: students share the renders of identical poses and the CNN's codes
         of identical views (a sweep's episodes of one target retrace each other's first
-        steps); exact with one torch thread, as a sweep's workers run."""
+        steps); exact with one torch thread, as a sweep's workers run.
+
+        ``reuse_p_e``: an in-process ``proposed`` episode with the synthetic localiser and one
+        teacher is not run again at another P^E when an earlier run of the same episode (same
+        target, scenario, seed, start, agent and transfer settings but P^E) would get every
+        answer the same there (:func:`same_answers`): the student's stream and the
+        localiser's do not depend on P^E, so it would act the same, action for action. Its
+        outcome is returned with the new P^E and ``same_as_p_e`` naming the run's; kept until
+        :meth:`forget_teachers`."""
         self.scene = scene
         self.config = config or WorldConfig()
         self.sim = IndoorSim(scene, self.config)
@@ -205,8 +229,13 @@ class EpisodeRunner:
         self._episodes: dict[tuple[int, str, int], Episode] = {}
         # Per cell head: the CNN's codes of views already seen, by a hash of their pixels.
         self._view_codes: dict[str, dict[bytes, np.ndarray]] | None = {} if view_cache else None
+        # ... and the map updates of the depth images the render cache hands out again.
+        self._depth_memo = DepthMemo() if view_cache else None
         if view_cache:
             self.sim.render_cache = RenderCache()
+        self.reuse_p_e = reuse_p_e
+        # (what the episode is but P^E, the localiser's draws, the outcome) of runs to reuse.
+        self._p_e_runs: list[tuple[tuple[Any, ...], list[float], EpisodeOutcome]] = []
 
     def matcher_for(self, head: str) -> CellMatcher:
         """The backbone with the shipped cell head ``head`` (one backbone for all heads)."""
@@ -297,6 +326,9 @@ class EpisodeRunner:
             del self._proxies[key]
         if not keep:
             self._episodes.clear()
+        self._p_e_runs.clear()
+        if self._depth_memo is not None:
+            self._depth_memo.clear()
         if self._view_codes is not None:
             self._view_codes.clear()
         if self.sim.render_cache is not None:
@@ -338,11 +370,34 @@ class EpisodeRunner:
         t0 = time.perf_counter()
         episode = self.episode(target_id, scenario, seed, student_start)
         acfg = dataclasses.replace(agent or AgentConfig(), method=method)
+        tcfg = transfer or TransferConfig()
+        reuse_key: tuple[Any, ...] | None = None
+        if (
+            self.reuse_p_e
+            and method == "proposed"
+            and teacher is None
+            and tcfg.localizer == "synthetic"
+            and tcfg.teachers == 1
+        ):
+            start = episode.student_start.as_tuple()
+            reuse_key = (
+                target_id,
+                scenario,
+                seed,
+                start,
+                acfg,
+                dataclasses.replace(tcfg, p_error=0),
+            )
+            for key, draws, done in self._p_e_runs:
+                assert done.p_error is not None  # a synthetic run's
+                if key == reuse_key and same_answers(draws, done.p_error, tcfg.p_error):
+                    # Only runs are kept, so ``done`` was run at its own P^E.
+                    return dataclasses.replace(done, p_error=tcfg.p_error, same_as_p_e=done.p_error)
         rng = np.random.default_rng([seed, target_id, 7])
         remotes: list[ZmqTransport] = []
         endpoints: list[RemoteTeacher] = []
-        tcfg = transfer or TransferConfig()
         clients: list[TeacherClient] = []
+        in_process: list[StudentProxy] = []
         drives: list[np.ndarray | None] = []  # each teacher's drive (world): its map's frame
         own = 0  # the episode's own teacher among them
         if method == "proposed":
@@ -350,6 +405,7 @@ class EpisodeRunner:
                 eps, own = self.teacher_episodes(episode, tcfg.teachers)
                 for ep in eps:
                     proxy = self.configured_proxy(ep, tcfg, acfg.cell_head)
+                    in_process.append(proxy)
                     clients.append(TeacherClient(InProcessTransport(proxy)))
                     drives.append(ep.teacher_path)
             else:
@@ -382,6 +438,7 @@ class EpisodeRunner:
             client,
             None if self._view_codes is None else self._view_codes.setdefault(acfg.cell_head, {}),
             tcfg.answer_form,
+            self._depth_memo,
         )
         try:
             trace = student.run(target_id, first)
@@ -418,7 +475,7 @@ class EpisodeRunner:
         # The remote teacher asked: the chosen one, else the first.
         endpoint = endpoints[chosen or 0].endpoint if endpoints else None
         entered, nearest = _approach(self.sim, self.scene, target_id, episode, trace)
-        return EpisodeOutcome(
+        outcome = EpisodeOutcome(
             episode,
             method,
             metrics,
@@ -443,6 +500,11 @@ class EpisodeRunner:
             tcfg.answer_form if method == "proposed" else "sparse",
             student.teacher_text,
         )
+        if reuse_key is not None:
+            localizer = in_process[0].localizer
+            assert isinstance(localizer, SyntheticLocalizer)
+            self._p_e_runs.append((reuse_key, list(localizer.draws), outcome))
+        return outcome
 
     def teacher_episodes(self, episode: Episode, n: int) -> tuple[list[Episode], int]:
         """The episodes whose teachers a student with ``n`` teachers may ask, and where its

@@ -31,6 +31,7 @@ import numpy as np
 
 from connav.config import CameraConfig, DetectorConfig
 from connav.geometry import SE2, GridSpec
+from connav.mapping.memo import DepthMemo
 from connav.world.render import pinhole_directions
 
 
@@ -44,13 +45,18 @@ class DetectorCoverage:
         detector: DetectorConfig,
         floor_z_m: float = 0.05,
         bearing_step_deg: float = 2.0,
+        memo: DepthMemo | None = None,
     ) -> None:
+        """``memo``: the cells of read-only depth images seen before at the same pose come
+        from it instead of being computed again (exact, :mod:`connav.mapping.memo`)."""
         if not bearing_step_deg > 0:
             raise ValueError(f"bearing_step_deg must be > 0, got {bearing_step_deg!r}")
         self.grid = grid
         self.camera = camera
         self.detector = detector
         self.floor_z_m = float(floor_z_m)
+        self.bearing_step_deg = float(bearing_step_deg)
+        self.memo = memo
         self.swept = np.zeros(grid.shape, dtype=bool)
         dirs = pinhole_directions(camera.width_px, camera.height_px, camera.hfov_deg)
         dirs = dirs.astype(np.float64).reshape(camera.height_px, camera.width_px, 3)
@@ -107,9 +113,26 @@ class DetectorCoverage:
 
     def update(self, depth_m: np.ndarray, pose: SE2) -> int:
         """Sweep the cells of one view; returns how many cells were newly swept."""
-        cells = self.cone_cells(depth_m, pose)
-        flat = np.unique(cells[:, 0] * self.grid.cols + cells[:, 1])
+        if self.memo is None:
+            flat = self._flat_cells(depth_m, pose)
+        else:
+            kind = (
+                "coverage",
+                self.grid,
+                self.camera,
+                self.detector,
+                self.floor_z_m,
+                self.bearing_step_deg,
+            )
+            flat = self.memo.get(kind, depth_m, pose, lambda: self._flat_cells(depth_m, pose))
         swept = self.swept.reshape(-1)  # a view: writes go to ``swept``
         new = int(np.count_nonzero(~swept[flat]))
         swept[flat] = True
         return new
+
+    def _flat_cells(self, depth_m: np.ndarray, pose: SE2) -> np.ndarray:
+        """The flat indices of the cells one view sweeps, once each (read-only)."""
+        cells = self.cone_cells(depth_m, pose)
+        flat = np.unique(cells[:, 0] * self.grid.cols + cells[:, 1])
+        flat.flags.writeable = False
+        return flat

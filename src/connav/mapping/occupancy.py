@@ -43,6 +43,7 @@ from scipy.special import expit
 from connav.config import CameraConfig
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2, GridSpec, disk_cells
+from connav.mapping.memo import DepthMemo
 from connav.mapping.ros_maps import map_server_fields, ros_map_files, top_row_first
 from connav.world.render import pinhole_directions
 
@@ -126,11 +127,18 @@ class OccupancyMap:
     """A log-odds occupancy grid on ``grid`` (map frame), fed by one pinhole depth camera."""
 
     def __init__(
-        self, grid: GridSpec, camera: CameraConfig, config: OccupancyConfig | None = None
+        self,
+        grid: GridSpec,
+        camera: CameraConfig,
+        config: OccupancyConfig | None = None,
+        memo: DepthMemo | None = None,
     ) -> None:
+        """``memo``: updates of read-only depth images seen before at the same pose are
+        applied from it instead of being computed again (exact, :mod:`connav.mapping.memo`)."""
         self.grid = grid
         self.camera = camera
         self.config = config or OccupancyConfig()
+        self.memo = memo
         self.logodds = np.zeros(grid.shape, dtype=np.float32)
         s = self.config.pixel_stride
         h, w = camera.height_px, camera.width_px
@@ -153,6 +161,21 @@ class OccupancyMap:
         Raises ``ValueError`` for a wrong shape, a non-float dtype or a negative depth.
         """
         d = self._check_depth(depth_m)
+        if self.memo is None:
+            touched, hit = self._update_cells(d, pose)
+        else:
+            kind = ("occupancy", self.grid, self.camera, self.config)
+            touched, hit = self.memo.get(kind, d, pose, lambda: self._update_cells(d, pose))
+        if len(touched) == 0:
+            return
+        cfg = self.config
+        flat = self.logodds.reshape(-1)  # a view: the grid is C-contiguous
+        step = np.where(hit, np.float32(cfg.hit_logodds), np.float32(cfg.miss_logodds))
+        flat[touched] = np.clip(flat[touched] + step, -cfg.clamp_logodds, cfg.clamp_logodds)
+
+    def _update_cells(self, d: np.ndarray, pose: SE2) -> tuple[np.ndarray, np.ndarray]:
+        """The flat indices of the cells one (checked) depth image touches, once each, and
+        whether each is hit (else seen through); read-only arrays (they may be memoised)."""
         cfg, grid = self.config, self.grid
         s = cfg.pixel_stride
         depth = d[::s, ::s].reshape(-1).astype(np.float64)
@@ -161,7 +184,7 @@ class OccupancyMap:
             valid &= depth * self._range_per_depth <= cfg.max_range_m
         idx = np.flatnonzero(valid)
         if len(idx) == 0:
-            return
+            return _frozen(np.zeros(0, dtype=np.int64)), _frozen(np.zeros(0, dtype=bool))
         local = self._per_depth[idx] * depth[idx, None]  # (P, 3) camera offset, robot yaw 0
         c, sn = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
         dx = c * local[:, 0] - sn * local[:, 1]
@@ -203,13 +226,8 @@ class OccupancyMap:
         else:
             miss_mask = np.zeros(grid.rows * grid.cols, dtype=bool)
         miss_mask &= ~hit_mask  # a cell both hit and seen through this update counts as a hit
-
-        flat = self.logodds.reshape(-1)  # a view: the grid is C-contiguous
         touched = np.flatnonzero(hit_mask | miss_mask)
-        step = np.where(
-            hit_mask[touched], np.float32(cfg.hit_logodds), np.float32(cfg.miss_logodds)
-        )
-        flat[touched] = np.clip(flat[touched] + step, -cfg.clamp_logodds, cfg.clamp_logodds)
+        return _frozen(touched), _frozen(hit_mask[touched])
 
     def _check_depth(self, depth_m: np.ndarray) -> np.ndarray:
         d = np.asarray(depth_m)
@@ -330,3 +348,8 @@ class OccupancyMap:
         files = ros_map_files(p, *self.to_ros(image=pgm.name))
         p.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_many(files)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a

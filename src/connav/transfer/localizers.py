@@ -162,6 +162,9 @@ class SyntheticLocalizer:
         # A served proxy calls this from several worker threads: one call's two draws must
         # stay together, so concurrent calls take their draws in the order they get the lock.
         self._lock = threading.Lock()
+        # The uniform draw of every answer so far, in order: an answer failed iff its draw is
+        # below P^E, so these say at which other P^E the same queries get the same answers.
+        self.draws: list[float] = []
 
     def localize(self, image: np.ndarray | None = None) -> LocalizeResult:
         with self._lock:  # cheap (no CNN): the ground-truth callback is serialised too
@@ -175,7 +178,9 @@ class SyntheticLocalizer:
         top = truth
         n = len(self.places)
         # Draw both numbers every call so the stream does not depend on the outcome.
-        fail = self.rng.random() < self.p_error
+        u = float(self.rng.random())
+        self.draws.append(u)
+        fail = u < self.p_error
         other = int(self.rng.integers(max(n - 1, 1)))
         if fail and n > 1:
             top = other if other < truth else other + 1

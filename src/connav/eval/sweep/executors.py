@@ -90,7 +90,7 @@ class _Worker:
                 import ray
 
                 scene = ray.get(src)
-            self.runners[key] = EpisodeRunner(scene, view_cache=True)
+            self.runners[key] = EpisodeRunner(scene, view_cache=True, reuse_p_e=True)
         return self.runners[key]
 
     def run(self, task: Task) -> dict[str, Any]:
