@@ -10,9 +10,10 @@ computed.
 
 Keyed by the consumer's settings (``kind``: the grid, camera and config it computes with), the
 array's identity and the pose bit for bit. An entry holds its array, so the identity cannot be
-reused by another array while the entry lives; arrays that can be written to are never kept
-(their pixels could change under the same identity). At most ``max_entries``, the least
-recently used dropped.
+reused by another array while the entry lives. Only arrays flagged read-only are kept, and
+they are trusted not to change (the render cache's are never written); a writeable one could
+change its pixels under the same identity, so its update is always computed. At most
+``max_entries``, the least recently used dropped.
 """
 
 from __future__ import annotations
