@@ -195,7 +195,6 @@ class Student:
         # inflated obstacle map quantises distances to walls as the world's grid does.
         n = 2 * int(round(half / res)) + 1
         self.grid = GridSpec(-half - res / 2, -half - res / 2, res, n, n)
-        self.depth_memo = depth_memo
         self.occupancy = OccupancyMap(self.grid, world.camera, memo=depth_memo)
         self.object_map = ObjectMap(self.grid, world.camera, config.object_map)
         self.planner = make_planner(_PLANNER_OF[config.method])

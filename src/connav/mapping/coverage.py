@@ -55,8 +55,9 @@ class DetectorCoverage:
         self.camera = camera
         self.detector = detector
         self.floor_z_m = float(floor_z_m)
-        self.bearing_step_deg = float(bearing_step_deg)
         self.memo = memo
+        # What the memoised cells depend on besides the image and the pose.
+        self._memo_kind = ("coverage", grid, camera, detector, self.floor_z_m, bearing_step_deg)
         self.swept = np.zeros(grid.shape, dtype=bool)
         dirs = pinhole_directions(camera.width_px, camera.height_px, camera.hfov_deg)
         dirs = dirs.astype(np.float64).reshape(camera.height_px, camera.width_px, 3)
@@ -116,15 +117,9 @@ class DetectorCoverage:
         if self.memo is None:
             flat = self._flat_cells(depth_m, pose)
         else:
-            kind = (
-                "coverage",
-                self.grid,
-                self.camera,
-                self.detector,
-                self.floor_z_m,
-                self.bearing_step_deg,
+            flat = self.memo.get(
+                self._memo_kind, depth_m, pose, lambda: self._flat_cells(depth_m, pose)
             )
-            flat = self.memo.get(kind, depth_m, pose, lambda: self._flat_cells(depth_m, pose))
         swept = self.swept.reshape(-1)  # a view: writes go to ``swept``
         new = int(np.count_nonzero(~swept[flat]))
         swept[flat] = True

@@ -139,6 +139,8 @@ class OccupancyMap:
         self.camera = camera
         self.config = config or OccupancyConfig()
         self.memo = memo
+        # What the memoised update depends on besides the image and the pose.
+        self._memo_kind = ("occupancy", grid, camera, self.config)
         self.logodds = np.zeros(grid.shape, dtype=np.float32)
         s = self.config.pixel_stride
         h, w = camera.height_px, camera.width_px
@@ -164,8 +166,9 @@ class OccupancyMap:
         if self.memo is None:
             touched, hit = self._update_cells(d, pose)
         else:
-            kind = ("occupancy", self.grid, self.camera, self.config)
-            touched, hit = self.memo.get(kind, d, pose, lambda: self._update_cells(d, pose))
+            touched, hit = self.memo.get(
+                self._memo_kind, d, pose, lambda: self._update_cells(d, pose)
+            )
         if len(touched) == 0:
             return
         cfg = self.config
