@@ -388,3 +388,13 @@ def test_bad_sizes_raise_value_error(
     vgg = bb.VGG16.from_state_dict(vgg_state)
     with pytest.raises(ValueError, match="at least 16x16 px, got 8x8"):
         vgg.embed(_random_images(1, 8))
+
+
+def test_the_default_batch_gives_the_features_of_any_other(effnet: bb.EfficientNetLite0) -> None:
+    # The teacher's histories and the students' views are embedded at DEFAULT_BATCH: a view's
+    # features must not depend on it (the sweeps' rows did not change with it).
+    assert effnet.batch_size == bb.DEFAULT_BATCH
+    images = _random_images(bb.DEFAULT_BATCH + 3, 224, seed=5)
+    default = effnet.feature_map(images).numpy()
+    one_batch = effnet.feature_map(images, batch_size=len(images)).numpy()
+    np.testing.assert_allclose(default, one_batch, atol=1e-5)

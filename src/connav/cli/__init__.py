@@ -14,6 +14,8 @@ import sys
 
 import typer
 
+from connav.allocator import keep_freed_memory
+
 # Importing a command module registers its top-level commands on ``app`` (in this order:
 # retrieval, localizer-eval, sweep, ...); the groups follow, in the order of ``--help``.
 from connav.cli import (  # noqa: F401 (sweep: registers)
@@ -41,6 +43,7 @@ __all__ = ["app", "main", "parse_pose", "parse_seeds"]
 
 
 def main() -> None:
+    keep_freed_memory()
     try:
         app()
     except (ConnavError, OSError) as exc:  # bad input or an unwritable path: one clear line

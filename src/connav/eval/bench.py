@@ -120,7 +120,10 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
         times = time_it(embed, 3 if quick else 5)
         per_view = [t / len(views) for t in times]
         results.append(
-            _result(f"embed one view {px}x{px} (efficientnet_lite0, batch 32)", per_view)
+            _result(
+                f"embed one view {px}x{px} (efficientnet_lite0, batch {backbone.batch_size})",
+                per_view,
+            )
         )
     results.extend(_navigation_benchmarks(scene, quick))
     results.append(gym_benchmark(scene, 3 if quick else 5))

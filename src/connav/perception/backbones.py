@@ -50,6 +50,12 @@ DEFAULT_BACKBONE = "efficientnet_lite0"
 
 WeightsPath: TypeAlias = str | os.PathLike[str]
 
+# Images per forward pass. 8 was the fastest of 4, 8, 16 and 32 at both camera sizes on one
+# thread (EfficientNet-Lite0, 224 px: 20 ms per view at 8 against 26 at 32; 128 px: 6.6
+# against 6.9, with connav.allocator's settings): a batch's activations stay in cache and
+# under the allocator's mmap threshold. A view's features do not depend on its batch.
+DEFAULT_BATCH = 8
+
 
 class Backbone(abc.ABC):
     """A frozen CNN that turns uint8 RGB images into feature maps and unit-norm embeddings.
@@ -57,7 +63,7 @@ class Backbone(abc.ABC):
     Args:
         input_size: side in px of the square that images are resized to (bilinear, antialiased;
             the aspect ratio is not kept). ``None`` (default) feeds images at their own size.
-        batch_size: images per forward pass (bounds peak memory); default 32.
+        batch_size: images per forward pass (bounds peak memory); default ``DEFAULT_BATCH``.
 
     Subclasses set the class attributes below, build ``self.model`` (in eval mode) and implement
     :meth:`_features`.
@@ -75,7 +81,7 @@ class Backbone(abc.ABC):
 
     model: nn.Module
 
-    def __init__(self, *, input_size: int | None = None, batch_size: int = 32) -> None:
+    def __init__(self, *, input_size: int | None = None, batch_size: int = DEFAULT_BATCH) -> None:
         if input_size is not None:
             _check_int("input_size", input_size, self.min_input_size)
         _check_int("batch_size", batch_size, 1)
@@ -248,7 +254,7 @@ class EfficientNetLite0(Backbone):
         weights_path: WeightsPath | None = None,
         *,
         input_size: int | None = None,
-        batch_size: int = 32,
+        batch_size: int = DEFAULT_BATCH,
     ) -> None:
         super().__init__(input_size=input_size, batch_size=batch_size)
         # Imported here so that importing this module stays cheap and works without them.
@@ -371,7 +377,7 @@ class VGG16(Backbone):
         weights_path: WeightsPath | None = None,
         *,
         input_size: int | None = None,
-        batch_size: int = 32,
+        batch_size: int = DEFAULT_BATCH,
     ) -> None:
         if weights_path is None:
             raise ConnavError(
@@ -393,7 +399,7 @@ class VGG16(Backbone):
         state_dict: Mapping[str, torch.Tensor],
         *,
         input_size: int | None = None,
-        batch_size: int = 32,
+        batch_size: int = DEFAULT_BATCH,
     ) -> VGG16:
         """Build from an in-memory torchvision-format state dict (e.g. ``VGG16Net().state_dict()``).
 

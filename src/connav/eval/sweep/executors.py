@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from connav.agent import AgentConfig
+from connav.allocator import keep_freed_memory
 from connav.errors import ConnavError
 from connav.eval.episode import TransferConfig
 from connav.eval.sweep.config import SweepConfig, remote_teacher
@@ -193,7 +194,7 @@ def _proc_init(q: Any, folders: dict[str, str], settings: _Settings, parent_pid:
     import torch
 
     _die_with_parent(parent_pid)
-
+    keep_freed_memory()
     torch.set_num_threads(1)  # one core per worker process
     _PROC_QUEUE = q
     _PROC_WORKER = _Worker(dict(folders), settings)
@@ -289,6 +290,7 @@ class _RayWorker(_Worker):
     def __init__(self, scenes: dict[str, Any], settings: _Settings) -> None:
         import torch
 
+        keep_freed_memory()
         torch.set_num_threads(1)
         super().__init__(scenes, settings)
 
