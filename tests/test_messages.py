@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import io
+
 import cbor2
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from PIL import Image
 
 from connav.geometry import GridSpec
 from connav.mapping.codec import sparsify
@@ -123,6 +126,18 @@ def test_image_codec_refuses_tiny_huge_and_out_of_shape_images() -> None:
     check_image_size(32, 64, camera_aspect=0.5)  # the camera's own shape
     with pytest.raises(ImageError, match="not a PNG/JPEG/WebP image"):
         decode_image(b"not an image")
+    # The same bytes give the same words, free of any object's address, so a served reply
+    # equals the in-process one; a PNG cut short still says what went wrong.
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    png = buf.getvalue()
+    for garbage, words in ((b"\x00", "1 bytes of no image format"), (png[:60], "PNG/JPEG")):
+        texts = []
+        for _ in range(2):
+            with pytest.raises(ImageError, match=words) as err:
+                decode_image(garbage)
+            texts.append(str(err.value))
+        assert texts[0] == texts[1] and "0x" not in texts[0]
 
 
 @given(

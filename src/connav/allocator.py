@@ -2,9 +2,10 @@
 
 glibc's ``malloc`` serves a block above its mmap threshold (128 KB at first, raised
 dynamically to at most 32 MB) with a fresh ``mmap`` and gives it back to the kernel on
-``free``, and trims the heap's free top above its trim threshold. A CNN forward pass and the
-planner's cone sweeps allocate and free the same large arrays again and again, so each time
-the kernel maps and zeroes them anew, page by page: 5,700 page faults per 224 px view at
+``free``, and trims the heap's free top above its trim threshold. A CNN forward pass
+allocates and frees the same large activations again and again (``perf record -e
+page-faults``: torch's fill kernel and oneDNN's convolutions took three quarters of the
+faults), so each time the kernel maps and zeroes them anew, page by page: 5,700 page faults per 224 px view at
 batch 32 (EfficientNet-Lite0 on one thread; 2,500 at batch 8), ~29 million in the paper
 sweep (85 s of system time against 968 s of user time). With the thresholds raised, freed
 blocks stay in the process and are reused: 0 faults per view at batch 8, 33 -> 20 ms per

@@ -6,10 +6,11 @@ camera's). Below both :mod:`connav.transfer.messages` (which carries the bytes) 
 from __future__ import annotations
 
 import io
+import re
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from connav.errors import ConnavError
 
@@ -52,8 +53,15 @@ def decode_image(data: bytes, camera_aspect: float | None = None) -> np.ndarray:
             return np.asarray(im.convert("RGB"))
     except ImageError:
         raise
+    except UnidentifiedImageError:
+        # PIL's own message names the buffer object by its memory address: a reply must say
+        # the same for the same bytes, whichever process answers.
+        raise ImageError(
+            f"not a PNG/JPEG/WebP image: {len(data)} bytes of no image format this proxy reads"
+        ) from None
     except Exception as exc:  # PIL raises many types on garbage
-        raise ImageError(f"not a PNG/JPEG/WebP image: {exc}") from None
+        detail = re.sub(r" at 0x[0-9a-fA-F]+", "", str(exc))
+        raise ImageError(f"not a PNG/JPEG/WebP image: {detail}") from None
 
 
 #: Lossy formats a query image may be sent in (the proxy reads PNG too).
