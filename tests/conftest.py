@@ -25,10 +25,15 @@ import pytest
 import trimesh
 from PIL import Image
 
+from connav.allocator import keep_freed_memory
 from connav.config import RobotConfig, WorldConfig
 from connav.world.navgrid import NavGrid
 from connav.world.render import Renderer
 from connav.world.scene import Room, Scene, SceneObject
+
+# The connav command's allocator settings, whichever test runs first (the CNN's activations
+# are otherwise faulted in page by page on every batch).
+keep_freed_memory()
 
 WALL_H = 2.5
 PARTITION_X = 4.03

@@ -137,18 +137,26 @@ def episode_birdseye_array(
 
 
 def gallery_figure(ids: list[int], images: np.ndarray, columns: int = 12) -> Figure:
-    """The target images in a numbered grid."""
+    """The target images in a numbered grid: one mosaic in one axes (a hundred axes took
+    seconds to lay out and save)."""
     n = len(ids)
     cols = min(columns, max(1, n))
     rows = max(1, math.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.1, rows * 1.2))
-    flat = np.atleast_1d(axes).ravel()
-    for ax in flat:
-        ax.axis("off")
-    for ax, oid, img in zip(flat, ids, images):
-        ax.imshow(img)
-        ax.set_title(str(oid), fontsize=6, pad=1)
-    fig.subplots_adjust(wspace=0.05, hspace=0.25)
+    fig, ax = plt.subplots(figsize=(cols * 1.1, rows * 1.2))
+    ax.axis("off")
+    if n == 0:
+        return fig
+    imgs = np.asarray(images)[:n]
+    h, w = imgs.shape[1:3]
+    gap, top = max(1, w // 20), max(1, h // 5)  # between tiles; the number's strip above each
+    mosaic = np.full((rows * (h + top), cols * (w + gap), 3), 255, dtype=np.uint8)
+    for k, (oid, img) in enumerate(zip(ids, imgs)):
+        r, c = divmod(k, cols)
+        y, x = r * (h + top) + top, c * (w + gap)
+        mosaic[y : y + h, x : x + w] = img[..., :3]
+        ax.text(x + w / 2, y - top / 2, str(oid), fontsize=6, ha="center", va="center")
+    ax.imshow(mosaic, interpolation="antialiased")
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=1)
     return fig
 
 

@@ -283,6 +283,9 @@ def evaluate_tour_maps(
     configs = tuple(configs)
     scores = {c: MapScore(*c) for c in configs}
     near = np.where(depth <= 3.2, oid, -1)
+    # Each view's pixel count per object id, once (not one pass over every id image per target).
+    ids = int(near.max()) + 2
+    near_counts = np.stack([np.bincount(v.ravel() + 1, minlength=ids) for v in near])
     geoms: dict[tuple[str, tuple[int, ...]], list[ViewGeometry]] = {}
 
     def geometry(kcfg: ObjectMapConfig, shape: tuple[int, ...]) -> list[ViewGeometry]:
@@ -295,7 +298,9 @@ def evaluate_tour_maps(
 
     seen = 0
     for obj, t_emb, t_code in zip(targets, temb, tcode):
-        labels = oracle_view_similarity(near, obj.id) >= 0.003
+        shown = near_counts[:, obj.id + 1] if obj.id + 1 < ids else np.zeros(len(near))
+        # The same float32 fractions as oracle_view_similarity(near, obj.id).
+        labels = (shown / near[0].size).astype(np.float32) >= 0.003
         if not labels.any():
             continue
         seen += 1

@@ -23,23 +23,30 @@ HUE_BINS = 12
 GREY_BINS = 4
 #: Length of one histogram.
 COLOUR_BINS = 2 * HUE_BINS + GREY_BINS
+_CHUNK = 32  # views per pass in cell_histograms
 
 
-def colour_bins(images: NDArray[np.uint8]) -> NDArray[np.int64]:
-    """The bin ``0 .. COLOUR_BINS - 1`` of each pixel of uint8 RGB ``(N, H, W, 3)``."""
+def _rgb_batch(images: NDArray[np.uint8]) -> NDArray[np.uint8]:
     imgs = np.ascontiguousarray(images, dtype=np.uint8)
     if imgs.ndim != 4 or imgs.shape[-1] != 3:
         raise ValueError(f"images must be uint8 RGB (N, H, W, 3), got shape {imgs.shape}")
+    return imgs
+
+
+def colour_bins(images: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The bin ``0 .. COLOUR_BINS - 1`` of each pixel of uint8 RGB ``(N, H, W, 3)``."""
+    imgs = _rgb_batch(images)
     n, h, w, _ = imgs.shape
     if n == 0:
-        return np.zeros((0, h, w), dtype=np.int64)
+        return np.zeros((0, h, w), dtype=np.uint8)
     # cvtColor works per pixel: the batch goes through as one tall image.
     hsv = cv2.cvtColor(imgs.reshape(n * h, w, 3), cv2.COLOR_RGB2HSV).reshape(n, h, w, 3)
-    hue = hsv[..., 0].astype(np.int64)  # 0..179
-    sat, val = hsv[..., 1], hsv[..., 2]
+    hue, sat, val = hsv[..., 0], hsv[..., 1], hsv[..., 2]  # hue 0..179
+    # All in uint8 (every bin < 2 * HUE_BINS + GREY_BINS): a batch of 224 px views is tens
+    # of millions of pixels, and int64 temporaries made this cost as much as a CNN pass.
     chromatic = (sat >= 64) & (val >= 48)
-    chrom_bin = (hue * HUE_BINS) // 180 * 2 + (val >= 160)
-    grey_bin = 2 * HUE_BINS + np.minimum(val.astype(np.int64) // 64, GREY_BINS - 1)
+    chrom_bin = hue // (180 // HUE_BINS) * 2 + (val >= 160)
+    grey_bin = 2 * HUE_BINS + np.minimum(val // 64, GREY_BINS - 1)
     return np.where(chromatic, chrom_bin, grey_bin)
 
 
@@ -59,11 +66,17 @@ def cell_histograms(images: NDArray[np.uint8], rows: int, cols: int) -> NDArray[
     blocks (the feature map's cells)."""
     if rows < 1 or cols < 1:
         raise ValueError(f"need rows, cols >= 1, got {rows}, {cols}")
-    bins = colour_bins(images)
-    n, h, w = bins.shape
-    block = block_edges(h, rows)[:, None] * cols + block_edges(w, cols)[None, :]
-    key = (np.arange(n)[:, None, None] * (rows * cols) + block[None]) * COLOUR_BINS + bins
-    counts = np.bincount(key.ravel(), minlength=n * rows * cols * COLOUR_BINS)
+    images = _rgb_batch(images)
+    n, h, w = images.shape[:3]
+    block = (block_edges(h, rows)[:, None] * cols + block_edges(w, cols)[None, :]) * COLOUR_BINS
+    cells = rows * cols * COLOUR_BINS
+    counts = np.zeros((n, cells), dtype=np.int64)
+    # A chunk of views at a time keeps the per-pixel keys in cache (a tour is 1,000+ views).
+    for a in range(0, max(n, 1), _CHUNK):
+        bins = colour_bins(images[a : a + _CHUNK])
+        m = len(bins)
+        key = (np.arange(m)[:, None, None] * cells + block[None]) + bins
+        counts[a : a + m] = np.bincount(key.ravel(), minlength=m * cells).reshape(m, cells)
     return _normalised(counts.reshape(n, rows, cols, COLOUR_BINS).astype(np.float64))
 
 
