@@ -79,3 +79,14 @@ def test_bad_input() -> None:
         cell_histograms(np.zeros((1, 4, 4, 3), dtype=np.uint8), 0, 2)
     with pytest.raises(ValueError, match="fraction"):
         centre_histograms(np.zeros((1, 4, 4, 3), dtype=np.uint8), 0.0)
+
+
+def test_a_long_batch_equals_its_views_one_by_one() -> None:
+    # More views than one pass takes (the histograms are built a chunk at a time), and none.
+    images = np.random.default_rng(3).integers(0, 256, (70, 14, 14, 3), dtype=np.uint8)
+    whole = cell_histograms(images, 7, 7)
+    alone = np.concatenate([cell_histograms(images[i : i + 1], 7, 7) for i in range(70)])
+    np.testing.assert_array_equal(whole, alone)
+    assert cell_histograms(images[:0], 7, 7).shape == (0, 7, 7, COLOUR_BINS)
+    with pytest.raises(ValueError, match="RGB"):
+        cell_histograms(np.zeros((4, 4, 3), dtype=np.uint8), 2, 2)
