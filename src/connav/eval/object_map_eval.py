@@ -284,7 +284,7 @@ def evaluate_tour_maps(
     scores = {c: MapScore(*c) for c in configs}
     near = np.where(depth <= 3.2, oid, -1)
     # Each view's pixel count per object id, once (not one pass over every id image per target).
-    ids = int(near.max()) + 2
+    ids = max([int(near.max()), *(o.id for o in targets)]) + 2  # id -1 (none) is column 0
     near_counts = np.stack([np.bincount(v.ravel() + 1, minlength=ids) for v in near])
     geoms: dict[tuple[str, tuple[int, ...]], list[ViewGeometry]] = {}
 
@@ -298,9 +298,8 @@ def evaluate_tour_maps(
 
     seen = 0
     for obj, t_emb, t_code in zip(targets, temb, tcode):
-        shown = near_counts[:, obj.id + 1] if obj.id + 1 < ids else np.zeros(len(near))
         # The same float32 fractions as oracle_view_similarity(near, obj.id).
-        labels = (shown / near[0].size).astype(np.float32) >= 0.003
+        labels = (near_counts[:, obj.id + 1] / near[0].size).astype(np.float32) >= 0.003
         if not labels.any():
             continue
         seen += 1
