@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -238,3 +239,24 @@ def test_scores_of_many_targets_are_each_target_s_scores() -> None:
         head.scores_many(targets[0], cells)
     with pytest.raises(ValueError, match="length 4"):
         head.scores_many(np.zeros((2, 3)), cells)
+
+
+def test_scores_of_many_targets_over_many_blocks_are_bit_for_bit(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The proxy's layout, cell codes as one ``(cells, D)`` matrix: every target's row of
+    :meth:`scores_many` equals :meth:`scores` of that target bit for bit, over cells that fill
+    several blocks and a partial last one, with the shipped block size and a small one."""
+    from connav.perception import cellhead
+
+    head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=128, colour_bins=0))
+    with torch.no_grad():
+        head.log_scale.fill_(math.log(7.3))
+        head.bias.fill_(1.7)
+    rng = np.random.default_rng(11)
+    cells = rng.standard_normal((3 * cellhead.SCORE_BLOCK_ROWS + 77, 128)).astype(np.float32)
+    targets = rng.standard_normal((5, 128)).astype(np.float32)
+    for rows in (cellhead.SCORE_BLOCK_ROWS, 64):
+        monkeypatch.setattr(cellhead, "SCORE_BLOCK_ROWS", rows)
+        many = head.scores_many(targets, cells)
+        assert many.shape == (5, len(cells))
+        for t, got in zip(targets, many, strict=True):
+            assert np.array_equal(got, head.scores(t, cells))

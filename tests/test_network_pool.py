@@ -427,26 +427,11 @@ def test_numpy_s_blas_runs_on_one_thread_while_a_pool_serves() -> None:
         assert _blas_threads() == before
 
 
-def _same_answer(got: bytes, want: bytes, batch: int) -> bool:
-    """Byte for byte when each worker takes one request; maps to float rounding (one
-    quantisation step) when object-map queries may be answered together."""
-    if batch == 1 or got == want:
-        return got == want
-    from connav.transfer.messages import ObjectMapReply
-
-    a, b = decode(got), decode(want)
-    if not (isinstance(a, ObjectMapReply) and isinstance(b, ObjectMapReply)):
-        return False
-    return a.request_id == b.request_id and bool(
-        np.abs(a.map.dense() - b.map.dense()).max() <= 1 / 255 + 1e-6
-    )
-
-
 @pytest.mark.parametrize("batch", [1, 8])
 def test_concurrent_students_get_the_in_process_answers(proxy, batch) -> None:  # type: ignore[no-untyped-def]
     """Four students at once, object-map queries (by code and by image: CNN calls in two
-    workers at once) and localize queries: with one request per worker turn every reply byte
-    for byte the in-process one; in batches, the same maps to float rounding."""
+    workers at once) and localize queries: every reply byte for byte the in-process one, with
+    one request per worker turn and in batches."""
     from connav.transfer.messages import LocalizeQuery, ObjectMapQuery, encode
     from connav.transfer.proxy import encode_image
 
@@ -466,7 +451,7 @@ def test_concurrent_students_get_the_in_process_answers(proxy, batch) -> None:  
             with ZmqTransport(ep, timeout_s=30.0, retries=0) as t:
                 for k in range(12):
                     j = (i * 3 + k) % len(queries)
-                    if not _same_answer(t.request(queries[j]) or b"", expected[j], batch):
+                    if t.request(queries[j]) != expected[j]:
                         errors.append(f"student {i}, request {k}")
 
         threads = [threading.Thread(target=student, args=(i,)) for i in range(4)]

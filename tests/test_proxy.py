@@ -228,8 +228,8 @@ def test_a_damaged_geometry_cache_is_made_again(setup) -> None:  # type: ignore[
 
 def test_a_batch_of_requests_gets_each_request_s_reply(setup) -> None:  # type: ignore[no-untyped-def]
     """``handle_many``: object-map queries by code answered together, everything else one by
-    one, replies in the requests' order; each the reply of ``handle`` (maps to float rounding:
-    the batch's matrix product sums in another order)."""
+    one, replies in the requests' order; each byte for byte the reply of ``handle`` (the
+    batch's scores are each target's own matrix-vector products, ``CellHead.scores_many``)."""
     runner, _target, folder = setup
     history = load_history(folder)
     proxy = StudentProxy(history, runner.matcher)
@@ -245,16 +245,8 @@ def test_a_batch_of_requests_gets_each_request_s_reply(setup) -> None:  # type: 
     ]
     got = proxy.handle_many(requests)
     assert len(got) == len(requests)
-    peaks = 0
-    for request, reply in zip(requests, got, strict=True):
-        want = proxy.handle(request)
-        a, b = decode(reply), decode(want)
-        assert type(a) is type(b) and a.request_id == b.request_id
-        if isinstance(a, ObjectMapReply):
-            assert isinstance(b, ObjectMapReply)
-            np.testing.assert_allclose(a.map.dense(), b.map.dense(), atol=1 / 255 + 1e-6)
-            peaks += int(len(b.map.indices) > 0)
-        else:
-            assert reply == want
+    assert got == [proxy.handle(r) for r in requests]
+    maps = [decode(r) for r in got]
+    peaks = sum(isinstance(m, ObjectMapReply) and len(m.map.indices) > 0 for m in maps)
     assert peaks >= 2  # real maps were compared, not only empty ones
     assert proxy.handle_many(requests[:1]) == [proxy.handle(requests[0])]  # one: exactly

@@ -57,6 +57,10 @@ DEFAULT_HEAD = "colour"
 _FORMAT = 1
 
 
+#: Cells per block of :meth:`CellHead.scores_many` (the fastest of 256 to 2,048 measured).
+SCORE_BLOCK_ROWS = 1024
+
+
 @dataclass(frozen=True)
 class CellHeadConfig:
     in_dim: int = 1280  # backbone channels
@@ -145,9 +149,14 @@ class CellHead(nn.Module):
 
     def scores_many(self, target_codes: np.ndarray, cell_codes: np.ndarray) -> np.ndarray:
         """``(B, N, h, w)`` logits of ``B`` target codes ``(B, D)`` against cell codes
-        ``(N, h, w, D)``: :meth:`scores` of each, as one matrix product that reads the cell
-        codes once. Equal to ``B`` calls of :meth:`scores` to float rounding (the product's
-        summation order differs); exactly equal for ``B = 1``."""
+        ``(N, h, w, D)``: :meth:`scores` of each, reading the cell codes from memory once.
+        The codes go through in blocks of ``SCORE_BLOCK_ROWS`` cells (512 KB at D = 128: in
+        a core's cache) and each block gets the ``B`` matrix-vector products, so that a
+        row's sum is the one :meth:`scores` makes of the codes as one ``(cells, D)`` matrix
+        (the proxy's layout): equal bit for bit there, to float rounding for other shapes.
+        One matrix product of all ``B`` reads the codes once too, but BLAS packs the whole
+        25 MB operand of a 1,000-view history first: 8 targets on one thread took 8.5 ms so,
+        5.7 ms in blocks, 12.6 ms one by one (AMD EPYC with AVX-512)."""
         t = np.asarray(target_codes, dtype=np.float32)
         if t.ndim != 2:
             raise ValueError(f"target codes must be (B, D), got {t.shape}")
@@ -158,10 +167,17 @@ class CellHead(nn.Module):
             raise ValueError(
                 f"codes must have length {self.config.out_dim}: targets {t.shape}, cells {c.shape}"
             )
-        scale = float(self.log_scale.detach().exp())
-        flat = c.reshape(-1, c.shape[-1])
-        out = scale * (t @ flat.T) - float(self.bias.detach())
-        return out.astype(np.float32, copy=False).reshape((len(t), *c.shape[:-1]))
+        flat = np.ascontiguousarray(c.reshape(-1, c.shape[-1]))
+        out = np.empty((len(t), len(flat)), dtype=np.float32)
+        step = SCORE_BLOCK_ROWS
+        for a in range(0, len(flat), step):
+            block = flat[a : a + step]
+            for b in range(len(t)):
+                np.matmul(block, t[b], out=out[b, a : a + step])
+        # The same float32 operations as scores' scale * (c @ t) - bias.
+        out *= float(self.log_scale.detach().exp())
+        out -= float(self.bias.detach())
+        return out.reshape((len(t), *c.shape[:-1]))
 
     def _check(self, x: torch.Tensor | np.ndarray, ndim: int, what: str) -> torch.Tensor:
         t = torch.as_tensor(x, dtype=torch.float32)

@@ -108,8 +108,8 @@ class MapAnswers:
     def probabilities(self, unit_codes: np.ndarray) -> list[np.ndarray]:
         """The object maps of ``B`` unit target codes ``(B, D)`` (checked by the caller) as
         ``(rows, cols)`` float32 probability grids, every cell that cannot reach even odds
-        at 0. The head's scores of all ``B`` come from one matrix product, which reads the
-        history's codes once (see ``CellHead.scores_many``)."""
+        at 0. The head's scores of all ``B`` read the history's codes from memory once
+        (``CellHead.scores_many``), each equal to one query's bit for bit."""
         codes = np.asarray(unit_codes, dtype=np.float32)
         all_sims = self.matcher.scores_many(codes, self._matrix)
         grid = self.views.grid
@@ -335,10 +335,10 @@ class StudentProxy:
 
     def handle_many(self, requests: list[bytes]) -> list[bytes]:
         """:meth:`handle` of each request, in order, with the object-map queries that carry a
-        code and ask for the sparse form answered together: one matrix product for all of
-        them reads the history's codes once (a served proxy's workers take waiting requests
-        in batches). Their maps equal :meth:`handle`'s to float rounding; a batch of one is
-        :meth:`handle` exactly; every other request is answered as :meth:`handle` does."""
+        code and ask for the sparse form answered together: their scores read the history's
+        codes once (a served proxy's workers take waiting requests in batches). Their replies
+        equal :meth:`handle`'s byte for byte; every other request is answered as
+        :meth:`handle` does."""
         replies: list[bytes] = [b""] * len(requests)
         batch: list[tuple[int, int, np.ndarray]] = []  # position, request id, unit code
         for i, request in enumerate(requests):
