@@ -119,8 +119,8 @@ class _Recorder:
 def test_the_default_student_localises_frugally(runner, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """Default ``LocalizeConfig``: views sent as WebP at the camera's size, up to 8 at the
     start and one at a sub-goal, none from where a view was answered ``novel`` already
-    (0.5 m, 22.5°), and none after the first alignment while the robot stays near it; the
-    every-view rule sends more bytes."""
+    (0.5 m, 22.5°), and none after the alignment is confirmed (by the second answer) while the
+    robot stays near it; the every-view rule sends more bytes."""
     import dataclasses
     import math
 
@@ -155,7 +155,9 @@ def test_the_default_student_localises_frugally(runner, monkeypatch) -> None:  #
                 assert decode_image(image).shape[:2] == (cam.height_px, cam.width_px)
             answered = [k for k, (_m, r) in enumerate(sent) if r.hypotheses]  # type: ignore[attr-defined]
             if answered:
-                assert answered[0] == len(sent) - 1  # nothing asked once aligned
+                # At P^E 0 the second answer confirms the first: nothing asked after it.
+                assert len(answered) <= 2
+                assert len(answered) == 1 or answered[1] == len(sent) - 1
                 aligned += 1
             novel = out[name].student._novel_poses
             assert len(novel) == out[name].trace.novel_answers
@@ -178,6 +180,7 @@ def test_bad_localize_config_is_refused() -> None:
         {"again_after_m": float("nan")},
         {"skip_novel_m": -0.5},
         {"subgoal_views": 0},
+        {"confirm_within_m": float("inf")},
     ):
         with pytest.raises(ConnavError, match="LocalizeConfig"):
             LocalizeConfig(**bad)  # type: ignore[arg-type]
@@ -211,3 +214,55 @@ def test_a_reused_p_e_episode_is_the_episode_run_there(house) -> None:  # type: 
     assert 1.0 in [o.p_error for _, _, o in runs]  # P^E 1 failed every answer: run anew
     reusing.forget_teachers()
     assert not reusing._p_e_runs
+
+
+def test_an_alignment_is_merged_at_once_and_confirmed_or_dropped(runner) -> None:  # type: ignore[no-untyped-def]
+    """``confirm_within_m``: the first answer is merged; a second that puts the teacher map's
+    peak at the same place confirms it, one that does not drops it, and after that only two
+    answers in a row that agree are merged; a confirmed alignment outlives one contrary
+    answer. Answers are built by hand: ``right`` answers from two view poses imply one
+    teacher → student transform, ``wrong`` another (metres and 90° away)."""
+    from connav.agent import LocalizeConfig
+
+    loc = LocalizeConfig(confirm_within_m=1.0)
+    cfg = AgentConfig(max_steps=4, localize=loc)
+    target = runner.scene.targets[0].id
+    transfer = TransferConfig(teacher_camera_px=128)
+    st = runner.run(target, "start_goal", "proposed", 0, cfg, transfer=transfer).student
+    assert st.teacher_map is not None and len(st.teacher_map.values) > 0
+    true_tf = SE2(1.5, -0.5, 0.4)  # teacher → student
+    wrong_tf = SE2(-4.0, 3.0, 0.4 + np.pi / 2)
+
+    def answer(tf: SE2, view: SE2) -> tuple[tuple[float, float, float, float], ...]:
+        h = tf.inverse() @ view  # the view's pose in the teacher's frame
+        return ((h.x_m, h.y_m, h.yaw_rad, 1.0),)
+
+    def reset() -> None:
+        st.teacher_aligned, st._last_answer = [], None
+        st._confirmed = st._doubted = False
+
+    v1, v2, v3 = SE2(0.0, 0.0, 0.0), SE2(0.75, 0.25, np.pi / 2), SE2(-0.5, 1.0, -2.0)
+    reset()
+    assert st._settle(answer(true_tf, v1), v1, 1.0) and len(st.teacher_aligned) == 1
+    assert not st._confirmed
+    first = st.teacher_aligned[0].copy()
+    assert st._settle(answer(true_tf, v2), v2, 1.0) and st._confirmed
+    assert np.array_equal(st.teacher_aligned[0], first)
+    assert st._settle(answer(wrong_tf, v3), v3, 1.0)  # one answer against two: kept
+    assert np.array_equal(st.teacher_aligned[0], first) and st._confirmed
+
+    reset()
+    assert st._settle(answer(wrong_tf, v1), v1, 1.0) and st.teacher_aligned
+    assert not st._settle(answer(true_tf, v2), v2, 1.0)  # contradicted: dropped
+    assert st.teacher_aligned == [] and st._doubted
+    assert not st._settle(answer(wrong_tf, v3), v3, 1.0)  # doubted: one answer is not merged
+    assert st.teacher_aligned == []
+    assert st._settle(answer(wrong_tf, v1), v1, 1.0) and st._confirmed  # two in a row agree
+    assert len(st.teacher_aligned) == 1
+
+    # The same place 0.9 m apart agrees at 1 m; 45°+ apart in heading does not.
+    reset()
+    near = SE2(0.9, 0.0, 0.0) @ true_tf
+    assert st._same_place(true_tf, near, 1.0) and not st._same_place(true_tf, near, 0.5)
+    turned = SE2(0.0, 0.0, np.pi / 4 + 0.05) @ true_tf
+    assert not st._same_place(true_tf, turned, 1e6)

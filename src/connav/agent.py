@@ -30,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,12 +77,18 @@ class LocalizeConfig:
     ``again_after_m``: once aligned, the student asks again only when it stands farther than
     this [m] from where it was aligned (``None``: at every look-around, the paper's rule).
     ``image``: how a view is sent (format, quality, size).
+    ``confirm_within_m``: an alignment is merged at once and confirmed by the next answer
+    that puts the teacher map's peak within this distance [m] and 45° of where the
+    alignment put it; until then the student asks at every look-around. An answer that
+    disagrees drops the alignment, and from then on only two answers in a row that agree
+    are merged (``None``: every answer is merged, no confirmation).
     """
 
     views: int = 8
     subgoal_views: int = 1
     skip_novel_m: float | None = 0.5
     again_after_m: float | None = 5.0
+    confirm_within_m: float | None = 1.0
     image: ImageEncoding = field(default_factory=lambda: ImageEncoding(75, None, "webp"))
 
     def __post_init__(self) -> None:
@@ -89,17 +96,22 @@ class LocalizeConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConnavError(f"LocalizeConfig.{name} must be an integer >= 1, got {v!r}")
-        for name in ("skip_novel_m", "again_after_m"):
+        for name in ("skip_novel_m", "again_after_m", "confirm_within_m"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ConnavError(f"LocalizeConfig.{name} must be >= 0 [m] or None, got {v}")
 
 
-#: Every view, every look-around, the camera's image at quality 90: what the paper's student
-#: sends (and the default student sent before it was frugal), for comparisons (16: all the
-#: latest views a student keeps).
+#: Every view, every look-around, the camera's image at quality 90, every answer merged: what
+#: the paper's student sends (and the default student sent before it was frugal), for
+#: comparisons (16: all the latest views a student keeps).
 LOCALIZE_EVERY_VIEW = LocalizeConfig(
-    views=16, subgoal_views=16, skip_novel_m=None, again_after_m=None, image=ImageEncoding()
+    views=16,
+    subgoal_views=16,
+    skip_novel_m=None,
+    again_after_m=None,
+    image=ImageEncoding(),
+    confirm_within_m=None,
 )
 
 
@@ -349,20 +361,27 @@ class Student:
             if reply.novel:
                 self.trace.novel_answers += 1
                 continue
-            dense = self.teacher_map.dense()
-            self.teacher_aligned = [
-                align(
-                    dense,
-                    self.teacher_map.grid,
-                    student_from_teacher(SE2(x, y, yaw), view.pose),
-                    self.grid,
-                )
-                for x, y, yaw, _score in reply.hypotheses
-            ]
-            if self.first_top_aligned is None and self.teacher_aligned:
-                self.first_top_aligned = self.teacher_aligned[0]
+            self.align_to(reply.hypotheses, view.pose)
             return True
         return False
+
+    def align_to(self, hypotheses: Sequence[Sequence[float]], view_pose: SE2) -> None:
+        """Align the teacher's map under each hypothesis ``(x, y, yaw, score)`` (the pose in
+        the teacher's frame of the view the student took at ``view_pose``), replacing any
+        earlier alignment."""
+        assert self.teacher_map is not None
+        dense = self.teacher_map.dense()
+        self.teacher_aligned = [
+            align(
+                dense,
+                self.teacher_map.grid,
+                student_from_teacher(SE2(x, y, yaw), view_pose),
+                self.grid,
+            )
+            for x, y, yaw, _score in hypotheses
+        ]
+        if self.first_top_aligned is None and self.teacher_aligned:
+            self.first_top_aligned = self.teacher_aligned[0]
 
     def _note_errors(self) -> None:
         if self.teacher is not None and self.teacher.errors:

@@ -40,7 +40,7 @@ from connav.config import WorldConfig
 from connav.geometry import SE2, wrap_angle
 from connav.mapping.coverage import DetectorCoverage
 from connav.mapping.memo import DepthMemo
-from connav.mapping.merge import merge_channels
+from connav.mapping.merge import merge_channels, student_from_teacher
 from connav.perception.cellhead import CellMatcher
 from connav.planning.local_planner import MOVES, segment_clear
 from connav.planning.viewpoints import (
@@ -107,6 +107,11 @@ class SearchStudent(Student):
         self.blocked_moves: set[tuple[int, int, int, int]] = set()
         self._aligned_at: np.ndarray | None = None  # own (x, y) [m] of the last alignment
         self._novel_poses: list[tuple[float, float, float]] = []  # views answered "novel"
+        # confirm_within_m: the latest answer's transform, whether the alignment is confirmed,
+        # and whether an answer has contradicted one (then two must agree to be merged).
+        self._last_answer: SE2 | None = None
+        self._confirmed = False
+        self._doubted = False
 
     # ------------------------------------------------------------------ sensing
     def observe(self, obs: Observation) -> None:
@@ -239,30 +244,94 @@ class SearchStudent(Student):
 
     def _localize_look(self, views: list[tuple[np.ndarray, Observation]], limit: int) -> None:
         """Localisation after a look-around, by ``AgentConfig.localize``: not again once
-        aligned (until the robot stands ``again_after_m`` from where it was), at most
-        ``limit`` of the look-around's views in the order they were seen, none from where an
-        answer was ``novel`` already."""
+        aligned (until the robot stands ``again_after_m`` from where it was; with
+        ``confirm_within_m``, not before the alignment is confirmed), at most ``limit`` of
+        the look-around's views in the order they were seen, none from where an answer was
+        ``novel`` already."""
         cfg = self.config.localize
         here = np.array(self.trace.poses_own[-1][:2])
         far = cfg.again_after_m
-        if self._aligned_at is not None and far is not None:
-            if np.hypot(*(here - self._aligned_at)) < far:
-                return
+        settled = self._aligned_at is not None and (cfg.confirm_within_m is None or self._confirmed)
+        if settled and far is not None and np.hypot(*(here - self._aligned_at)) < far:
+            return
         views = views[:limit]
-        if cfg.skip_novel_m is None:
+        if cfg.skip_novel_m is None and cfg.confirm_within_m is None:
             if self.localize(views, cfg.image):
                 self._aligned_at = here
             return
         for rgb, view in views:
-            if self._near_novel(view.pose, cfg.skip_novel_m):
+            if cfg.skip_novel_m is not None and self._near_novel(view.pose, cfg.skip_novel_m):
                 continue
-            novel_before = self.trace.novel_answers
-            if self.localize([(rgb, view)], cfg.image):
-                self._aligned_at = here
-                return
-            if self.trace.novel_answers == novel_before:
-                return  # no answer at all (the teacher is gone or refused): stop asking now
+            if cfg.confirm_within_m is None:
+                novel_before = self.trace.novel_answers
+                if self.localize([(rgb, view)], cfg.image):
+                    self._aligned_at = here
+                    return
+                if self.trace.novel_answers == novel_before:
+                    return  # no answer at all (the teacher is gone or refused): stop asking now
+            else:
+                if self.teacher is None or self.teacher_map is None:
+                    return
+                reply = self.teacher.localize(rgb, cfg.image)
+                self._note_errors()
+                if reply is None:
+                    return  # the teacher is gone or refused: stop asking now
+                self.trace.localizations += 1
+                if not reply.novel:
+                    if self._settle(reply.hypotheses, view.pose, cfg.confirm_within_m):
+                        self._aligned_at = here
+                    return
+                self.trace.novel_answers += 1
             self._novel_poses.append(view.pose.as_tuple())
+
+    def _settle(
+        self,
+        hypotheses: tuple[tuple[float, float, float, float], ...],
+        view_pose: SE2,
+        within_m: float,
+    ) -> bool:
+        """One answer under ``confirm_within_m``; True when the map is aligned after it. The
+        first answer is merged at once; the next confirms it when both put the teacher map's
+        peak within ``within_m`` and 45° of each other, else the alignment is dropped and
+        only two answers in a row that agree are merged from then on (one wrong answer, a
+        random place, otherwise sends the student to a wrong copy of the peak for long)."""
+        x, y, yaw, _ = hypotheses[0]
+        where = student_from_teacher(SE2(x, y, yaw), view_pose)
+        last, self._last_answer = self._last_answer, where
+        agree = last is not None and self._same_place(last, where, within_m)
+        if self._confirmed:
+            if agree:  # the paper's rule again once far: the newer answer, same place
+                self.align_to(hypotheses, view_pose)
+            else:
+                self._last_answer = last  # one answer against two: kept
+            return True
+        if self.teacher_aligned:  # merged, waiting for its confirmation
+            if agree:
+                self._confirmed = True
+                return True
+            self.teacher_aligned = []
+            self._aligned_at = None
+            self._doubted = True
+            return False
+        if agree or not self._doubted:
+            self.align_to(hypotheses, view_pose)
+            self._confirmed = agree
+            return True
+        return False
+
+    def _same_place(self, a: SE2, b: SE2, within_m: float) -> bool:
+        """Whether transforms ``a`` and ``b`` (teacher → student frame) put the teacher map's
+        peak within ``within_m`` and 45° of each other."""
+        assert self.teacher_map is not None
+        m = self.teacher_map
+        k = int(np.argmax(m.values)) if len(m.values) else None
+        if k is None:
+            peak = np.zeros((1, 2))
+        else:
+            peak = m.grid.cell_to_world(np.array(divmod(int(m.indices[k]), m.grid.cols))[None])
+        gap = float(np.hypot(*(a.apply(peak)[0] - b.apply(peak)[0])))
+        turn = abs(float(wrap_angle(a.yaw_rad - b.yaw_rad)))
+        return gap <= within_m and turn <= math.pi / 4
 
     def _near_novel(self, pose: SE2, radius_m: float) -> bool:
         """Whether a view answered ``novel`` stood within ``radius_m`` and 22.5° of ``pose``."""
