@@ -155,9 +155,11 @@ def test_the_default_student_localises_frugally(runner, monkeypatch) -> None:  #
                 assert decode_image(image).shape[:2] == (cam.height_px, cam.width_px)
             answered = [k for k, (_m, r) in enumerate(sent) if r.hypotheses]  # type: ignore[attr-defined]
             if answered:
-                # At P^E 0 the second answer confirms the first: nothing asked after it.
+                # At P^E 0 the second answer confirms the first: nothing asked after it,
+                # and at most confirm_tries queries wait for it.
                 assert len(answered) <= 2
                 assert len(answered) == 1 or answered[1] == len(sent) - 1
+                assert len(sent) - 1 - answered[0] <= stay.confirm_tries
                 aligned += 1
             novel = out[name].student._novel_poses
             assert len(novel) == out[name].trace.novel_answers
@@ -181,6 +183,7 @@ def test_bad_localize_config_is_refused() -> None:
         {"skip_novel_m": -0.5},
         {"subgoal_views": 0},
         {"confirm_within_m": float("inf")},
+        {"confirm_tries": 0},
     ):
         with pytest.raises(ConnavError, match="LocalizeConfig"):
             LocalizeConfig(**bad)  # type: ignore[arg-type]

@@ -82,6 +82,8 @@ class LocalizeConfig:
     alignment put it; until then the student asks at every look-around. An answer that
     disagrees drops the alignment, and from then on only two answers in a row that agree
     are merged (``None``: every answer is merged, no confirmation).
+    ``confirm_tries``: at most this many queries are sent for a confirmation; then the
+    alignment stands as it is until ``again_after_m``.
     """
 
     views: int = 8
@@ -89,10 +91,11 @@ class LocalizeConfig:
     skip_novel_m: float | None = 0.5
     again_after_m: float | None = 5.0
     confirm_within_m: float | None = 1.0
+    confirm_tries: int = 2
     image: ImageEncoding = field(default_factory=lambda: ImageEncoding(75, None, "webp"))
 
     def __post_init__(self) -> None:
-        for name in ("views", "subgoal_views"):
+        for name in ("views", "subgoal_views", "confirm_tries"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConnavError(f"LocalizeConfig.{name} must be an integer >= 1, got {v!r}")

@@ -112,6 +112,7 @@ class SearchStudent(Student):
         self._last_answer: SE2 | None = None
         self._confirmed = False
         self._doubted = False
+        self._confirm_asks = 0  # queries sent while an alignment waited for its confirmation
 
     # ------------------------------------------------------------------ sensing
     def observe(self, obs: Observation) -> None:
@@ -251,7 +252,11 @@ class SearchStudent(Student):
         cfg = self.config.localize
         here = np.array(self.trace.poses_own[-1][:2])
         far = cfg.again_after_m
-        settled = self._aligned_at is not None and (cfg.confirm_within_m is None or self._confirmed)
+        settled = self._aligned_at is not None and (
+            cfg.confirm_within_m is None
+            or self._confirmed
+            or self._confirm_asks >= cfg.confirm_tries
+        )
         if settled and far is not None and np.hypot(*(here - self._aligned_at)) < far:
             return
         views = views[:limit]
@@ -272,6 +277,8 @@ class SearchStudent(Student):
             else:
                 if self.teacher is None or self.teacher_map is None:
                     return
+                if self.teacher_aligned and not self._confirmed:
+                    self._confirm_asks += 1
                 reply = self.teacher.localize(rgb, cfg.image)
                 self._note_errors()
                 if reply is None:
