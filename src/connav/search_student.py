@@ -16,8 +16,8 @@ Spec (``AgentConfig(student="search")``, the default; the paper's student is
   variant) picks a viewpoint — a lattice node and a heading — and its lattice route; the robot
   drives it, re-checking each move on the latest map, and turns to the heading there (the views
   of the arrival and of those turns go to the object map and, for ``proposed``, to the
-  localiser while ``AgentConfig.localize`` says it needs one: not once aligned, not from
-  where the teacher was not). Control returns to the planner when the viewpoint is reached, when a move is
+  localiser while ``AgentConfig.localize`` says it needs one: not once an alignment is
+  confirmed by a second answer, not from where the teacher was not). Control returns to the planner when the viewpoint is reached, when a move is
   blocked or refused, or when the route has already swept what the viewpoint would.
 * **Getting there**: a route is a path of the robot's own moves on its current map, so what
   is chosen can be driven; a viewpoint that cannot be reached ``max_failures`` times is given up
@@ -246,9 +246,9 @@ class SearchStudent(Student):
     def _localize_look(self, views: list[tuple[np.ndarray, Observation]], limit: int) -> None:
         """Localisation after a look-around, by ``AgentConfig.localize``: not again once
         aligned (until the robot stands ``again_after_m`` from where it was; with
-        ``confirm_within_m``, not before the alignment is confirmed), at most ``limit`` of
-        the look-around's views in the order they were seen, none from where an answer was
-        ``novel`` already."""
+        ``confirm_within_m``, not before the alignment is confirmed or ``confirm_tries``
+        queries have waited for it), at most ``limit`` of the look-around's views in the
+        order they were seen, none from where an answer was ``novel`` already."""
         cfg = self.config.localize
         here = np.array(self.trace.poses_own[-1][:2])
         far = cfg.again_after_m
