@@ -594,3 +594,16 @@ def test_parse_pose_only_ever_raises_connav_error(text: str) -> None:
     except ConnavError:
         return
     assert all(math.isfinite(v) for v in (p.x_m, p.y_m, p.yaw_rad))
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--pool", "0"], "--pool must be at least 1"),
+        (["--pool", "2", "--similarity", "cosine"], "--pool applies to --similarity head"),
+        (["--pool", "8"], "pool must be an integer in [1, 7]"),
+    ],
+)
+def test_retrieval_bad_pool(scene_dir: Path, args: list[str], fragment: str) -> None:
+    """One error line naming the option (a 224 px close-up's feature map is 7 x 7 cells)."""
+    assert_error(run("retrieval", scene_dir, *args), fragment)

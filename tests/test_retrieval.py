@@ -54,6 +54,40 @@ def test_head_similarity_is_each_gallery_images_best_cell() -> None:
             )
 
 
+def test_pooled_head_similarity_is_the_best_block_of_cells() -> None:
+    """``pool``: the head on every ``pool x pool`` block's mean features and mean cell
+    histograms, by hand for a 3 x 3 map; pool 1 is the single cells; a block larger than the
+    map is refused."""
+    import torch
+
+    from connav.errors import ConnavError
+    from connav.perception.colour import cell_histograms
+
+    matcher = CellMatcher(make_backbone(DEFAULT_BACKBONE))
+    rng = np.random.default_rng(1)
+    queries = rng.integers(0, 256, size=(2, 64, 64, 3), dtype=np.uint8)
+    gallery = rng.integers(0, 256, size=(2, 96, 96, 3), dtype=np.uint8)
+    assert np.array_equal(
+        head_similarities(matcher, queries, gallery, 1),
+        head_similarities(matcher, queries, gallery),
+    )
+    sim = head_similarities(matcher, queries, gallery, 2)
+    fm = torch.as_tensor(matcher.backbone.feature_map(gallery)).numpy()  # (2, C, 3, 3)
+    hist = cell_histograms(gallery, 3, 3)
+    t = matcher.target_code(queries)
+    for j in range(2):
+        best = np.full(2, -np.inf)
+        for r in range(2):
+            for c in range(2):
+                f = fm[j : j + 1, :, r : r + 2, c : c + 2].mean(axis=(2, 3), keepdims=True)
+                h = hist[j : j + 1, r : r + 2, c : c + 2].mean(axis=(1, 2), keepdims=True)
+                code = matcher.head.cell_codes(f, h)
+                best = np.maximum(best, [float(matcher.scores(q, code).max()) for q in t])
+        np.testing.assert_allclose(sim[:, j], best, atol=1e-4)
+    with pytest.raises(ConnavError, match="pool must be"):
+        head_similarities(matcher, queries, gallery, 4)
+
+
 @pytest.mark.slow
 def test_targets_of_a_generated_house_are_distinguishable() -> None:
     scene = generate_house(0)

@@ -27,6 +27,9 @@ def retrieval(
         str, typer.Option(help="'head' (the shipped cell head) or 'cosine' (backbone).")
     ] = "head",
     weights: Annotated[Path | None, typer.Option(help="Head weights (default: shipped).")] = None,
+    pool: Annotated[
+        int, typer.Option(help="head: score blocks of POOL x POOL cells (1: single cells).")
+    ] = 1,
 ) -> None:
     """Top-1/top-5 retrieval of each target image among close-ups taken 60–120° round."""
     import dataclasses
@@ -40,6 +43,10 @@ def retrieval(
             raise ConnavError(f"unknown similarity {similarity!r} (known: head, cosine)")
         if min(size, gallery_size or size) < 16:
             raise ConnavError("--size and --gallery-size must be at least 16 px")
+        if pool != 1 and similarity != "head":
+            raise ConnavError("--pool applies to --similarity head only")
+        if pool < 1:
+            raise ConnavError(f"--pool must be at least 1 cell, got {pool}")
         cfg, scene, renderer, nav = _load_world(scene_dir)
         icfg = dataclasses.replace(cfg.target_image, width_px=size, height_px=size)
         backbone = make_backbone(DEFAULT_BACKBONE)
@@ -56,10 +63,13 @@ def retrieval(
             if similarity == "head"
             else None,
             gallery_px=gallery_size,
+            pool=pool,
         )
     except (ConnavError, OSError) as exc:
         _fail(exc)
     row = {"backbone": DEFAULT_BACKBONE, "similarity": similarity, "size_px": size}
+    if pool != 1:
+        row["pool"] = pool
     typer.echo(json.dumps({**row, "gallery_px": gallery_size or size, **res.as_dict()}))
 
 

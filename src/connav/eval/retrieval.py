@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from connav.config import TargetImageConfig, WorldConfig
+from connav.errors import ConnavError
 from connav.perception.backbones import Backbone
 from connav.perception.cellhead import CellMatcher
 from connav.world.navgrid import NavGrid
@@ -61,16 +62,43 @@ def similarity_ranks(sim: np.ndarray) -> np.ndarray:
     return (sim >= own).sum(axis=1) - 1
 
 
-def head_similarities(matcher: CellMatcher, queries: np.ndarray, gallery: np.ndarray) -> np.ndarray:
+def head_similarities(
+    matcher: CellMatcher, queries: np.ndarray, gallery: np.ndarray, pool: int = 1
+) -> np.ndarray:
     """``(Q, G)`` similarities of uint8 query images ``(Q, H, W, 3)`` to gallery images: the
-    best cell logit of each gallery image against each query's target code."""
-    codes = matcher.view_codes(gallery)  # (G, h, w, D)
+    best cell logit of each gallery image against each query's target code. ``pool`` > 1
+    scores blocks of ``pool × pool`` cells instead (every position, stride one cell): the
+    head reads a block's mean features and the mean of its cells' colour histograms (the
+    histogram of the block, the cells being equal), as it reads one cell."""
+    if pool == 1:
+        codes = matcher.view_codes(gallery)  # (G, h, w, D)
+    else:
+        codes = pooled_view_codes(matcher, gallery, pool)
     return np.stack(
         [
             matcher.scores(t, codes).reshape(len(codes), -1).max(axis=1)
             for t in matcher.target_code(queries)
         ]
     )
+
+
+def pooled_view_codes(matcher: CellMatcher, images: np.ndarray, pool: int) -> np.ndarray:
+    """``(N, h − pool + 1, w − pool + 1, D)`` codes of every ``pool × pool`` block of the
+    views' cells: the head on the block's mean features (and mean cell histograms)."""
+    import torch
+    import torch.nn.functional as F
+
+    from connav.perception.colour import cell_histograms
+
+    fm = torch.as_tensor(matcher.backbone.feature_map(images))
+    h, w = int(fm.shape[-2]), int(fm.shape[-1])
+    if isinstance(pool, bool) or not isinstance(pool, int) or not 1 <= pool <= min(h, w):
+        raise ConnavError(f"pool must be an integer in [1, {min(h, w)}] cells, got {pool!r}")
+    colours = None
+    if matcher.head.config.colour_bins:
+        hist = torch.as_tensor(cell_histograms(images, h, w)).permute(0, 3, 1, 2)
+        colours = F.avg_pool2d(hist, pool, stride=1).permute(0, 2, 3, 1).numpy()
+    return matcher.head.cell_codes(F.avg_pool2d(fm, pool, stride=1), colours)
 
 
 def evaluate_retrieval(
@@ -84,14 +112,26 @@ def evaluate_retrieval(
     control: bool = False,
     matcher: CellMatcher | None = None,
     gallery_px: int | None = None,
+    pool: int = 1,
 ) -> RetrievalResult:
     """Retrieval over ``scene``'s targets with the backbone's cosine, or with ``matcher``'s
     head when given; ``control`` also scores queries with the object erased from the target
     image (chance is ``1 / n_queries``). ``gallery_px``: the side of the gallery's close-ups
     (default: the queries' ``image_config``), e.g. the robot camera's 128 px against 224 px
-    target images."""
+    target images; ``pool``: the head scores blocks of ``pool × pool`` cells
+    (:func:`head_similarities`)."""
     (res,) = evaluate_retrievals(
-        scene, backbone, seed, [matcher], config, image_config, nav, renderer, control, gallery_px
+        scene,
+        backbone,
+        seed,
+        [matcher],
+        config,
+        image_config,
+        nav,
+        renderer,
+        control,
+        gallery_px,
+        pool,
     )
     return res
 
@@ -107,6 +147,7 @@ def evaluate_retrievals(
     renderer: Renderer | None = None,
     control: bool = False,
     gallery_px: int | None = None,
+    pool: int = 1,
 ) -> list[RetrievalResult]:
     """:func:`evaluate_retrieval` once per entry of ``matchers`` (None: the backbone's cosine)
     on the same rendered queries, gallery and erased queries."""
@@ -138,10 +179,10 @@ def evaluate_retrievals(
         )
     out = []
     for matcher in matchers:
-        ranks = _ranks(matcher, backbone, images[keep], gallery)
+        ranks = _ranks(matcher, backbone, images[keep], gallery, pool)
         erased_top1 = erased_top5 = float("nan")
         if erased is not None:
-            erased_ranks = _ranks(matcher, backbone, erased, gallery)
+            erased_ranks = _ranks(matcher, backbone, erased, gallery, pool)
             erased_top1 = float(np.mean(erased_ranks == 0))
             erased_top5 = float(np.mean(erased_ranks < 5))
         out.append(
@@ -159,9 +200,13 @@ def evaluate_retrievals(
 
 
 def _ranks(
-    matcher: CellMatcher | None, backbone: Backbone, queries: np.ndarray, gallery: np.ndarray
+    matcher: CellMatcher | None,
+    backbone: Backbone,
+    queries: np.ndarray,
+    gallery: np.ndarray,
+    pool: int = 1,
 ) -> np.ndarray:
     """Each query's own gallery image's rank, by the head (``matcher``) or the cosine."""
     if matcher is not None:
-        return similarity_ranks(head_similarities(matcher, queries, gallery))
+        return similarity_ranks(head_similarities(matcher, queries, gallery, pool))
     return retrieval_ranks(backbone.embed(queries), backbone.embed(gallery))
