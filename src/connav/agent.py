@@ -49,6 +49,7 @@ from connav.planning.local_planner import LocalPlanner
 from connav.planning.viewpoints import SearchConfig
 from connav.transfer import verbal
 from connav.transfer.images import ImageEncoding
+from connav.transfer.messages import LocalizeReply
 from connav.transfer.transport import TeacherClient, parse_answer_form
 from connav.world.sim import IndoorSim, Observation
 
@@ -356,17 +357,25 @@ class Student:
         if self.teacher is None or self.teacher_map is None:
             return False
         for rgb, view in views:
-            reply = self.teacher.localize(rgb, encoding)
-            self._note_errors()
+            reply = self.ask_where(rgb, encoding)
             if reply is None:
                 return False  # the teacher is gone or broken: do not keep asking now
-            self.trace.localizations += 1
             if reply.novel:
-                self.trace.novel_answers += 1
                 continue
             self.align_to(reply.hypotheses, view.pose)
             return True
         return False
+
+    def ask_where(self, rgb: np.ndarray, encoding: ImageEncoding | None) -> LocalizeReply | None:
+        """One localisation query of the teacher, counted in the trace (and its ``novel``
+        answers); None when no answer came (the teacher is gone or refused)."""
+        assert self.teacher is not None
+        reply = self.teacher.localize(rgb, encoding)
+        self._note_errors()
+        if reply is not None:
+            self.trace.localizations += 1
+            self.trace.novel_answers += reply.novel
+        return reply
 
     def align_to(self, hypotheses: Sequence[Sequence[float]], view_pose: SE2) -> None:
         """Align the teacher's map under each hypothesis ``(x, y, yaw, score)`` (the pose in

@@ -259,36 +259,23 @@ class SearchStudent(Student):
         )
         if settled and far is not None and np.hypot(*(here - self._aligned_at)) < far:
             return
-        views = views[:limit]
-        if cfg.skip_novel_m is None and cfg.confirm_within_m is None:
-            if self.localize(views, cfg.image):
-                self._aligned_at = here
+        if self.teacher is None or self.teacher_map is None:
             return
-        for rgb, view in views:
+        for rgb, view in views[:limit]:
             if cfg.skip_novel_m is not None and self._near_novel(view.pose, cfg.skip_novel_m):
                 continue
-            if cfg.confirm_within_m is None:
-                novel_before = self.trace.novel_answers
-                if self.localize([(rgb, view)], cfg.image):
+            if cfg.confirm_within_m is not None and self.teacher_aligned and not self._confirmed:
+                self._confirm_asks += 1
+            reply = self.ask_where(rgb, cfg.image)
+            if reply is None:
+                return  # the teacher is gone or refused: stop asking now
+            if not reply.novel:
+                if cfg.confirm_within_m is None:
+                    self.align_to(reply.hypotheses, view.pose)
                     self._aligned_at = here
-                    return
-                if self.trace.novel_answers == novel_before:
-                    return  # no answer at all (the teacher is gone or refused): stop asking now
-            else:
-                if self.teacher is None or self.teacher_map is None:
-                    return
-                if self.teacher_aligned and not self._confirmed:
-                    self._confirm_asks += 1
-                reply = self.teacher.localize(rgb, cfg.image)
-                self._note_errors()
-                if reply is None:
-                    return  # the teacher is gone or refused: stop asking now
-                self.trace.localizations += 1
-                if not reply.novel:
-                    if self._settle(reply.hypotheses, view.pose, cfg.confirm_within_m):
-                        self._aligned_at = here
-                    return
-                self.trace.novel_answers += 1
+                elif self._settle(reply.hypotheses, view.pose, cfg.confirm_within_m):
+                    self._aligned_at = here
+                return
             self._novel_poses.append(view.pose.as_tuple())
 
     def _settle(
