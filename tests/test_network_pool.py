@@ -503,3 +503,66 @@ def test_synthetic_draws_stay_paired_across_threads() -> None:
         sys.setswitchinterval(interval)
     assert sorted(got) == want
     assert len(set(want)) > 1  # P^E 0.5 does fail sometimes: the test can tell pairs apart
+
+
+class SpareRecorder:
+    """Echoes a request; records whether its worker was given the helper thread
+    (``spare_core``), and runs a trivial task on the helper when it was."""
+
+    def __init__(self) -> None:
+        self.spare: list[bool] = []
+
+    def handle(self, request: bytes) -> bytes:
+        from connav.transfer.workers import spare_core
+
+        helper = spare_core()
+        self.spare.append(helper is not None)
+        if helper is not None:
+            assert helper.submit(lambda: 7).result(WAIT_S) == 7
+        return request
+
+
+@pytest.mark.parametrize(("workers", "spare"), [(2, True), (1, False)])
+def test_a_lone_request_may_take_the_idle_core(workers, spare) -> None:  # type: ignore[no-untyped-def]
+    """One student, one request at a time: with two workers the other is idle and nothing
+    waits, so the worker is given the pool's helper thread; with one worker there is none;
+    outside a worker there is none; the helper thread ends with the server."""
+    from connav.transfer.workers import spare_core
+
+    handler = SpareRecorder()
+    with ProxyServer(handler, "tcp://127.0.0.1:0", workers=workers) as server:
+        assert server.endpoint is not None
+        with ZmqTransport(server.endpoint, timeout_s=WAIT_S, retries=0) as t:
+            for i in range(3):
+                assert t.request(query(i)) == query(i)
+    assert handler.spare == [spare] * 3
+    assert spare_core() is None
+    assert not server_threads()
+
+
+def test_a_split_answer_is_the_in_process_answer(proxy, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """With a core to spare the proxy scores the history's rows in two threads (here on a
+    history small enough that every query is split): every served reply is the in-process
+    one byte for byte, and the queries were split."""
+    from connav.transfer import proxy as proxy_module
+    from connav.transfer.messages import ObjectMapQuery, encode
+
+    codes = proxy.matcher.target_code(proxy.history.rgb[:4])
+    queries = [encode(ObjectMapQuery(i + 1, code=c)) for i, c in enumerate(codes)]
+    expected = [proxy.handle(q) for q in queries]  # in process: not split (no worker)
+    monkeypatch.setattr(proxy_module._RowSplit, "MIN_ROWS", 1)
+    monkeypatch.setattr(proxy_module, "SCORE_BLOCK_ROWS", 8)
+    splits = []
+    split = proxy_module._RowSplit.split
+
+    def counted(*args: Any) -> np.ndarray:
+        splits.append(1)
+        return split(*args)
+
+    monkeypatch.setattr(proxy_module._RowSplit, "split", staticmethod(counted))
+    with ProxyServer(proxy, "tcp://127.0.0.1:0", workers=2) as server:
+        assert server.endpoint is not None
+        with ZmqTransport(server.endpoint, timeout_s=30.0, retries=0) as t:
+            got = [t.request(q) for q in queries]
+    assert got == expected
+    assert len(splits) == len(queries)

@@ -250,3 +250,27 @@ def test_a_batch_of_requests_gets_each_request_s_reply(setup) -> None:  # type: 
     peaks = sum(isinstance(m, ObjectMapReply) and len(m.map.indices) > 0 for m in maps)
     assert peaks >= 2  # real maps were compared, not only empty ones
     assert proxy.handle_many(requests[:1]) == [proxy.handle(requests[0])]  # one: exactly
+
+
+def test_scores_split_over_two_threads_are_bit_for_bit(setup) -> None:  # type: ignore[no-untyped-def]
+    """A served query with a core to spare scores the rows from a block boundary on in a
+    helper thread: the scores equal one product's bit for bit, for one target and several,
+    over a matrix that is not a whole number of blocks, on one BLAS thread (as served)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import threadpoolctl
+
+    from connav.perception.cellhead import SCORE_BLOCK_ROWS
+    from connav.transfer.proxy import _RowSplit
+
+    runner, _target, _folder = setup
+    rng = np.random.default_rng(5)
+    matrix = rng.standard_normal((3 * SCORE_BLOCK_ROWS + 77, 128)).astype(np.float32)
+    matrix /= np.linalg.norm(matrix, axis=1, keepdims=True)
+    targets = rng.standard_normal((3, 128)).astype(np.float32)
+    with threadpoolctl.threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(1) as helper:
+        for t in (targets[:1], targets):
+            whole = runner.matcher.scores_many(t, matrix)
+            split = _RowSplit.split(runner.matcher, t, matrix, helper)
+            assert split.shape == whole.shape == (len(t), len(matrix))
+            assert np.array_equal(split, whole)

@@ -24,6 +24,7 @@ import hashlib
 import io
 import math
 import zipfile
+from concurrent.futures import Executor
 from pathlib import Path
 from typing import Protocol
 
@@ -44,7 +45,7 @@ from connav.mapping.object_map import (
 )
 from connav.mapping.peaks import find_peaks, peak_table
 from connav.mapping.summary import summarize
-from connav.perception.cellhead import CellMatcher
+from connav.perception.cellhead import SCORE_BLOCK_ROWS, CellMatcher
 from connav.transfer import verbal
 from connav.transfer.images import MAX_IMAGE_SIDE_PX, ImageError, decode_image, encode_image
 from connav.transfer.localizers import LocalizeResult
@@ -64,6 +65,7 @@ from connav.transfer.messages import (
     encode,
     map_form_problem,
 )
+from connav.transfer.workers import spare_core
 
 # The image codec lives in connav.transfer.images; named here too.
 __all__ = [
@@ -84,6 +86,41 @@ BID_NEAR_M = 1.0  # a bid's mass_near: the share within this of the best cell
 
 class Localizer(Protocol):
     def localize(self, image: np.ndarray) -> LocalizeResult: ...
+
+
+class _RowSplit:
+    """A query with a core to spare splits its scores over two threads by rows.
+
+    A server with several workers holds numpy's BLAS on one thread (the workers are the
+    parallelism, ``connav.transfer.workers``), so one student's query alone would leave the
+    second core idle through its matrix-vector product, the answer's largest part. When the
+    server has a core to spare (:func:`~connav.transfer.workers.spare_core`: another worker
+    idle, no request waiting) the rows from a block boundary near the middle on go to its
+    helper thread (numpy releases the GIL). Every row's sum is the one the whole product
+    makes, so the scores are equal bit for bit (tested)."""
+
+    MIN_ROWS = 4 * SCORE_BLOCK_ROWS  # below this a thread hand-off costs more than it saves
+
+    @classmethod
+    def scores(cls, matcher: CellMatcher, codes: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+        """``matcher.scores_many(codes, matrix)``, split when a core is spare."""
+        helper = spare_core() if len(matrix) >= cls.MIN_ROWS else None
+        if helper is None:
+            return matcher.scores_many(codes, matrix)
+        return cls.split(matcher, codes, matrix, helper)
+
+    @staticmethod
+    def split(
+        matcher: CellMatcher, codes: np.ndarray, matrix: np.ndarray, helper: Executor
+    ) -> np.ndarray:
+        """``matcher.scores_many(codes, matrix)``, the second half of the rows on ``helper``."""
+        cut = max(len(matrix) // 2 // SCORE_BLOCK_ROWS, 1) * SCORE_BLOCK_ROWS
+        try:
+            rest = helper.submit(matcher.scores_many, codes, matrix[cut:])
+        except RuntimeError:  # the server is stopping: its helper takes nothing more
+            return matcher.scores_many(codes, matrix)
+        first = matcher.scores_many(codes, matrix[:cut])
+        return np.concatenate([first, rest.result()], axis=1)
 
 
 class MapAnswers:
@@ -111,7 +148,7 @@ class MapAnswers:
         at 0. The head's scores of all ``B`` read the history's codes from memory once
         (``CellHead.scores_many``), each equal to one query's bit for bit."""
         codes = np.asarray(unit_codes, dtype=np.float32)
-        all_sims = self.matcher.scores_many(codes, self._matrix)
+        all_sims = _RowSplit.scores(self.matcher, codes, self._matrix)
         grid = self.views.grid
         out = []
         for sims in all_sims:
@@ -128,7 +165,8 @@ class MapAnswers:
         by the caller) as computed before any threshold — every covered cell with its
         probability, below even odds too (``StackedViews.logodds``, the full path), and the
         ``(rows, cols)`` mask of the cells some view covers (the others: no information)."""
-        sims = self.matcher.scores(np.asarray(unit_code, dtype=np.float32), self._matrix)
+        code = np.asarray(unit_code, dtype=np.float32)[None]
+        sims = _RowSplit.scores(self.matcher, code, self._matrix)[0]
         lo, covered = self.views.logodds(sims.reshape(self._shape))
         return expit(lo).astype(np.float32), covered
 

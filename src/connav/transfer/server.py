@@ -253,6 +253,7 @@ class ProxyServer:
                         break
                     self._admit(sock, sched, frames)
             self._dispatch(sock, pool, sched)
+            pool.spare = pool.idle > 0 and sched.n_waiting == 0  # for the workers running
 
     def _wind_down(self, sock: zmq.Socket[Any], pool: _Pool, sched: _Scheduler) -> None:
         """After the stop: nothing more is read; waiting requests get an ``abandoned`` reply
@@ -354,6 +355,8 @@ class ProxyServer:
                 jobs.append(job)
             if not jobs:
                 return
+            # Set before the worker starts: what this batch may take (spare_core).
+            pool.spare = pool.idle > 1 and sched.n_waiting == 0
             pool.submit(jobs)
 
     def _answered(self, sock: zmq.Socket[Any], sched: _Scheduler, d: _Done) -> None:

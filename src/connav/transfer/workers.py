@@ -14,6 +14,7 @@ import threading
 import time
 import traceback
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -185,6 +186,19 @@ class _OneBlasThread:
                 cls._limits = None
 
 
+_worker = threading.local()  # in a pool's worker thread: .pool, the pool
+
+
+def spare_core() -> ThreadPoolExecutor | None:
+    """In a server's worker thread, while another worker is idle and no request waits (as
+    the socket thread last saw it): the pool's helper thread, to give part of the job being
+    computed to; None otherwise, and in any other thread. A handler splits its work on it
+    (``connav.transfer.proxy``): alone, one student's answer would leave the other core
+    idle, since the server holds numpy's BLAS on one thread."""
+    pool = getattr(_worker, "pool", None)
+    return pool.helper if pool is not None and pool.spare else None
+
+
 class _Pool:
     """Worker threads that compute ``handler.handle``. Batches of jobs go in through a queue;
     a batch of several goes to ``handler.handle_many`` when the handler has it (a failure
@@ -204,6 +218,12 @@ class _Pool:
         self._wake_lock = threading.Lock()  # no wake-up byte into a closed socket
         self._closed = False
         self.idle = n
+        # Another worker idle and nothing waiting: set by the socket thread, read by the
+        # workers (spare_core); the helper thread they may then give work to.
+        self.spare = False
+        self.helper = (
+            ThreadPoolExecutor(1, thread_name_prefix="connav-proxy-helper") if n > 1 else None
+        )
         self.running: dict[int, _Job] = {}  # id(job) → job, for the socket thread
         self.threads = [
             threading.Thread(target=self._run, name=f"connav-proxy-worker-{i}", daemon=True)
@@ -240,6 +260,7 @@ class _Pool:
         return out
 
     def _run(self) -> None:
+        _worker.pool = self
         while True:
             jobs = self.jobs.get()
             if jobs is None:
@@ -293,6 +314,8 @@ class _Pool:
         end = time.monotonic() + timeout_s
         for t in self.threads:
             t.join(max(0.0, end - time.monotonic()))
+        if self.helper is not None:  # its work is a part of a job (short): joined
+            self.helper.shutdown(wait=True, cancel_futures=True)
         with self._wake_lock:
             if not self._closed:
                 self._closed = True
