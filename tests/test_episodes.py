@@ -197,6 +197,45 @@ def test_detectable_cells_in_the_tiny_room(tiny) -> None:  # type: ignore[no-unt
     assert np.all(np.hypot(*(xy - pillar.centre[:2]).T) <= 1.6 + math.hypot(0.1, 0.1) + 1e-9)
 
 
+def test_a_long_target_is_detected_from_beyond_its_centre_s_range() -> None:
+    """A cabinet 3 m long (x 1.0..4.0, y 1.9..2.1, 1.5 m tall) in an empty 8 x 4 m room:
+    from (5.2, 2.0), 2.7 m from its centre but 1.2 m from its east end, the robot facing the
+    centre sees that end within 1.6 m, so the cell is detectable; from (5.75, 2.0), 1.75 m
+    from the end, it is not. Every detectable cell lies within 1.6 m of the cabinet's
+    footprint."""
+    from conftest import WALL_H, coloured_box
+    from connav.config import WorldConfig
+    from connav.world.render import Renderer
+    from connav.world.scene import Scene, SceneObject
+
+    lo, hi = (1.0, 1.9, 0.0), (4.0, 2.1, 1.5)
+    t = 0.1
+    meshes = {
+        "floor": coloured_box((0.0, 0.0, -0.02), (8.0, 4.0, 0.0), (128, 128, 128)),
+        "wall_s": coloured_box((0, 0, 0), (8, t, WALL_H), (200, 180, 160)),
+        "wall_n": coloured_box((0, 4 - t, 0), (8, 4, WALL_H), (160, 180, 200)),
+        "wall_w": coloured_box((0, t, 0), (t, 4 - t, WALL_H), (180, 200, 160)),
+        "wall_e": coloured_box((8 - t, t, 0), (8, 4 - t, WALL_H), (200, 160, 180)),
+        "obj0005_body": coloured_box(lo, hi, (40, 90, 200)),
+    }
+    cabinet = SceneObject(5, "cabinet", "cabinet", 2.5, 2.0, 0.0, 0.0, lo, hi)
+    scene = Scene(meshes=meshes, objects=[cabinet])
+    cfg = WorldConfig()
+    nav = NavGrid.from_scene(scene, cfg.robot, 0.1)
+    cells = detectable_cells(nav, Renderer(scene), cabinet.centre, 5, cfg)
+    found = {tuple(c) for c in cells.tolist()}
+    near, far = np.array([[5.2, 2.0]]), np.array([[5.75, 2.0]])
+    assert nav.is_traversable(near)[0] and nav.is_traversable(far)[0]
+    assert tuple(nav.grid.world_to_cell(near)[0].tolist()) in found
+    assert tuple(nav.grid.world_to_cell(far)[0].tolist()) not in found
+    xy = nav.grid.cell_to_world(cells)
+    gap = np.hypot(
+        np.maximum(np.maximum(lo[0] - xy[:, 0], xy[:, 0] - hi[0]), 0.0),
+        np.maximum(np.maximum(lo[1] - xy[:, 1], xy[:, 1] - hi[1]), 0.0),
+    )
+    assert np.all(gap <= 1.6 + 1e-9)
+
+
 # ---------------------------------------------------------------------- path helpers
 def test_resample_straight_line() -> None:
     path = resample_path(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.25, 0.7)

@@ -63,9 +63,14 @@ def detectable_cells(
     """Traversable cells from which the ideal detector fires when the robot faces the target
     (some ray of the 40° fan at camera height hits it within 1.6 m, horizontally)."""
     det, cam = config.detector, config.camera
+    # A hit lies on the target's faces, so no farther (horizontally) from ``target_xyz`` than
+    # their farthest vertex: only cells within the range of that reach can detect it (a
+    # fixed allowance for the object's size missed the far cells of large objects).
+    verts = renderer.triangles[renderer.face_object == target_id].reshape(-1, 3)
+    reach = float(np.hypot(*(verts[:, :2] - target_xyz[:2]).T).max()) if len(verts) else 0.0
     gx, gy = nav.grid.cell_centres()
     d = np.hypot(gx - target_xyz[0], gy - target_xyz[1])
-    cand = np.argwhere(nav.traversable & (d <= det.range_m + 1.0))
+    cand = np.argwhere(nav.traversable & (d <= det.range_m + reach + 0.01))
     if len(cand) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     xy = nav.grid.cell_to_world(cand)
