@@ -331,3 +331,103 @@ def test_cones_on_the_grid_and_across_its_edge_agree() -> None:
     cols = GRID.cols + 2 * pad
     r, c = np.divmod(big.flat[big.pos], cols)
     np.testing.assert_array_equal((r - pad) * GRID.cols + (c - pad), edge.flat[edge.pos])
+
+
+def _two_boxes() -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The room with two 0.2 m boxes, west at (2.0, 2.0) and east at (8.0, 2.0), every cell
+    swept but theirs: two views of the prior alone, 3 m either side of (5.0, 2.0)."""
+    west = [(20, 20), (20, 21), (21, 20), (21, 21)]
+    east = [(20, 80), (20, 81), (21, 80), (21, 81)]
+    maps = room(west + east)
+    swept = np.ones(GRID.shape, dtype=bool)
+    for r, c in west + east:
+        swept[r, c] = False
+    return maps, swept
+
+
+def test_views_of_the_prior_look_near_the_anchor_first() -> None:
+    maps, swept = _two_boxes()
+    planner = ViewpointPlanner(1.6, 40.0, SearchConfig(min_new_cells=1))
+    rng = np.random.default_rng(0)
+    here = np.array([5.0, 2.0])
+
+    def chosen(anchor: tuple[float, float] | None) -> Viewpoint:
+        vp = planner.choose(make_input(maps, swept, robot_xy=here, anchor_xy=anchor), rng)
+        assert vp is not None
+        return vp
+
+    # As far to drive either way: the start (the map origin) is nearer the west box.
+    assert chosen(None).xy[0] < 5.0
+    assert chosen((9.0, 2.0)).xy[0] > 5.0
+    assert chosen((1.0, 2.0)).xy[0] < 5.0
+    # An anchor at the origin is the start itself: the same viewpoint.
+    a, b = chosen(None), chosen((0.0, 0.0))
+    assert np.array_equal(a.xy, b.xy) and a.heading_rad == b.heading_rad
+
+
+def test_views_of_evidence_ignore_the_anchor() -> None:
+    """A 6 m shelf (y 2.0-2.1, x 2.0-8.0) holds evidence all along, and every view of it is
+    worth the same: the cost decides, and it measures from the start, whatever the anchor."""
+    cells = [(r, c) for r in (20, 21) for c in range(20, 81)]
+    maps = room(cells)
+    swept = np.ones(GRID.shape, dtype=bool)
+    primary = np.full(GRID.shape, 0.5, dtype=np.float32)
+    for r, c in cells:
+        swept[r, c] = False
+        primary[r, c] = 0.9
+    planner = ViewpointPlanner(1.6, 40.0, SearchConfig(min_new_cells=1, anchor_weight=4.0))
+    rng = np.random.default_rng(0)
+    here = np.array([5.0, 1.0])
+
+    def chosen(anchor: tuple[float, float] | None) -> Viewpoint:
+        inp = make_input(maps, swept, robot_xy=here, primary=primary, anchor_xy=anchor)
+        vp = planner.choose(inp, rng)
+        assert vp is not None and vp.value == pytest.approx(0.9)
+        return vp
+
+    plain, pulled = chosen(None), chosen((9.0, 2.0))
+    assert plain.xy[0] < 5.0  # towards the start's end of the shelf
+    assert np.array_equal(plain.xy, pulled.xy) and plain.heading_rad == pulled.heading_rad
+
+
+def test_bad_anchors_are_refused() -> None:
+    maps, swept = _two_boxes()
+    for bad in ((math.nan, 0.0), (1.0, 2.0, 3.0), (math.inf, 1.0)):
+        with pytest.raises(ValueError, match="anchor_xy"):
+            make_input(maps, swept, anchor_xy=bad)
+    with pytest.raises(ConnavError, match="unknown anchor 'peak'"):
+        SearchConfig(anchor="peak")
+
+
+def test_the_students_anchor_is_the_best_unswept_teacher_cell() -> None:
+    """``SearchStudent._anchor`` on hand-set maps: the aligned copies' best cell above the
+    prior that is not swept (excluded or not), None with ``anchor="start"``, without an
+    alignment, or once every cell above the prior is swept."""
+    import types
+
+    from connav.agent import AgentConfig
+    from connav.search_student import SearchStudent
+
+    a = np.full(GRID.shape, 0.5, dtype=np.float32)
+    b = np.full(GRID.shape, 0.5, dtype=np.float32)
+    a[10, 30] = 0.8  # cell centre (3.0, 1.0)
+    b[25, 60] = 0.9  # (6.0, 2.5), the best
+    swept = np.zeros(GRID.shape, dtype=bool)
+    fake = types.SimpleNamespace(
+        config=AgentConfig(search=SearchConfig(anchor="teacher")),
+        teacher_aligned=[a, b],
+        coverage=types.SimpleNamespace(swept=swept),
+        grid=GRID,
+    )
+    assert SearchStudent._anchor(fake) == pytest.approx((6.0, 2.5))  # type: ignore[arg-type]
+    swept[25, 60] = True
+    assert SearchStudent._anchor(fake) == pytest.approx((3.0, 1.0))  # type: ignore[arg-type]
+    swept[10, 30] = True
+    assert SearchStudent._anchor(fake) is None  # type: ignore[arg-type]
+    swept[:] = False
+    fake.teacher_aligned = []
+    assert SearchStudent._anchor(fake) is None  # type: ignore[arg-type]
+    fake.teacher_aligned = [a, b]
+    fake.config = AgentConfig()  # the default: the start
+    assert fake.config.search.anchor == "start"
+    assert SearchStudent._anchor(fake) is None  # type: ignore[arg-type]

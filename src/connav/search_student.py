@@ -157,7 +157,25 @@ class SearchStudent(Student):
             robot_yaw_rad=self.trace.poses_own[-1][2],
             blocked_moves=frozenset(self.blocked_moves),
             step_m=self.world.robot.step_m,
+            anchor_xy=self._anchor(),
         )
+
+    def _anchor(self) -> tuple[float, float] | None:
+        """Where views of the prior alone look first (``SearchConfig.anchor``): with
+        "teacher", the best cell of the aligned teacher maps above the prior that the detector
+        has not swept, excluded ones too (evidence that no view the robot can reach would
+        check, behind a wall say, is where to explore towards); else, or when there is none,
+        None (the start)."""
+        cfg = self.config.search
+        if cfg.anchor == "start" or not self.teacher_aligned:
+            return None
+        teacher = np.max(np.stack(self.teacher_aligned), axis=0)
+        open_ = np.where(self.coverage.swept, np.float32(0.0), teacher)
+        k = int(np.argmax(open_))
+        if not open_.reshape(-1)[k] > cfg.prior + 1e-6:
+            return None
+        xy = self.grid.cell_to_world(np.array([divmod(k, self.grid.cols)]))[0]
+        return (float(xy[0]), float(xy[1]))
 
     def _view_encoding(self) -> ImageEncoding:
         """A view goes as the localisation queries send it (``AgentConfig.localize.image``)."""

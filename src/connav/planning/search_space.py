@@ -21,6 +21,7 @@ from connav.world.navgrid import MoveLattice
 IntArray = NDArray[np.int64]
 
 FACE_MOVES = ("useful", "always", "never")
+ANCHORS = ("start", "teacher")
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class SearchConfig:
     # straight-line distance from the start [moves] of the nearest cell it would sweep (0:
     # only the robot's position counts).
     anchor_weight: float = 1.0
+    # Where views of the prior alone measure that distance from: "start", or "teacher": the
+    # aligned teacher maps' best unswept cell above ``prior`` while there is one (evidence no
+    # reachable view checks, behind a wall say; measured in docs/navigation.md, not default).
+    anchor: str = "start"
     # Turn to face a move (so the detector looks where the robot goes): "useful" when the
     # cone ahead would check something, "always", or "never" (translate sideways/back).
     face_moves: str = "always"
@@ -50,6 +55,8 @@ class SearchConfig:
             raise ConnavError(
                 f"unknown face_moves {self.face_moves!r} (known: {', '.join(FACE_MOVES)})"
             )
+        if self.anchor not in ANCHORS:
+            raise ConnavError(f"unknown anchor {self.anchor!r} (known: {', '.join(ANCHORS)})")
         if not self.anchor_weight >= 0:
             raise ConnavError(f"SearchConfig.anchor_weight must be >= 0, got {self.anchor_weight}")
         if self.headings < 1 or self.rays < 1 or self.min_new_cells < 1 or self.max_failures < 1:
@@ -65,8 +72,8 @@ class SearchInput:
     ``traversable``: where the robot may stand; ``occupied`` / ``free``: the obstacle map;
     ``swept``: the detector's coverage; ``primary`` / ``secondary``: the object map's channels;
     ``excluded``: cells that will not be claimed again; ``robot_xy`` [m]: the robot's position,
-    a node of its move lattice; ``own_cell_passable``: the robot may leave its own cell even
-    where the latest map inflates it.
+    a node of its move lattice; ``anchor_xy`` [m]: where the search looks first among views of
+    equal value (None: the map origin, the robot's start).
     """
 
     grid: GridSpec
@@ -83,6 +90,7 @@ class SearchInput:
     # Moves the robot has seen refused, as lattice node pairs ((i, j), (i', j')) in units of
     # ``step_m`` from the map origin, both directions.
     blocked_moves: frozenset[tuple[int, int, int, int]] = frozenset()
+    anchor_xy: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         shape = self.grid.shape
@@ -95,6 +103,12 @@ class SearchInput:
         for name in ("primary", "secondary"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"SearchInput.{name} must be finite")
+        if self.anchor_xy is not None and (
+            len(self.anchor_xy) != 2 or not np.all(np.isfinite(self.anchor_xy))
+        ):
+            raise ValueError(
+                f"SearchInput.anchor_xy must be two finite numbers, got {self.anchor_xy}"
+            )
 
 
 @dataclass(frozen=True, eq=False)

@@ -26,7 +26,10 @@ values it would sweep; ties (within 1e-9) by the max of the ``secondary`` channe
 lower cost — its moves, its turns (from the robot's heading for a turn in place, 2 for any
 drive) and ``anchor_weight`` times the straight-line distance from the start [moves] of the
 nearest cell it would sweep: look near the start first, from wherever that is seen best —,
-then the more cells of positive value it would sweep. A viewpoint
+then the more cells of positive value it would sweep. Among viewpoints that would sweep
+nothing above ``prior``, the distance is measured from the input's ``anchor_xy`` instead
+when it has one (``SearchConfig.anchor``: where to explore towards when the evidence cannot
+be checked from any reachable view). A viewpoint
 that would sweep fewer than ``min_new_cells`` such cells is not a candidate unless no
 viewpoint sweeps that many (then the leftovers: a small target may show only a few cells).
 The robot's own node is a candidate too: a turn in place wins whenever a turn checks as much
@@ -102,21 +105,22 @@ class ViewpointPlanner:
         self.range_m = float(range_m)
         self.fov_deg = float(fov_deg)
         self.config = config or SearchConfig()
-        self._start_key: tuple[GridSpec, float] | None = None
-        self._start_cache = np.zeros((0, 0), dtype=np.float32)
+        self._distance_cache: dict[tuple[GridSpec, float, tuple[float, float]], np.ndarray] = {}
         self._region: tuple[int, int] | None = None  # the frontier baseline's current region
 
     # ------------------------------------------------------------------ evaluation
-    def _start_moves(self, grid: GridSpec, step_m: float) -> np.ndarray:
-        """Each cell's straight-line distance from the start (the map origin) [moves]."""
-        key = (grid, step_m)
-        if self._start_key != key:
+    def _moves_from(self, grid: GridSpec, step_m: float, xy: tuple[float, float]) -> np.ndarray:
+        """Each cell's straight-line distance from ``xy`` [moves]; the start's (the origin)
+        and the latest other point's are kept."""
+        key = (grid, step_m, xy)
+        if key not in self._distance_cache:
             rc = np.indices(grid.shape).reshape(2, -1).T
-            xy = grid.cell_to_world(rc)
-            d = np.hypot(xy[:, 0], xy[:, 1]) / step_m
-            self._start_cache = d.astype(np.float32).reshape(grid.shape)
-            self._start_key = key
-        return self._start_cache
+            cells_xy = grid.cell_to_world(rc)
+            d = np.hypot(cells_xy[:, 0] - xy[0], cells_xy[:, 1] - xy[1]) / step_m
+            for old in [k for k in self._distance_cache if k[2] != (0.0, 0.0)]:
+                del self._distance_cache[old]
+            self._distance_cache[key] = d.astype(np.float32).reshape(grid.shape)
+        return self._distance_cache[key]
 
     def sweep(
         self,
@@ -204,7 +208,12 @@ class ViewpointPlanner:
         radius_cells = self.range_m / res + 1.0
         keep = _near(value > 0, node_cells, radius_cells)
         reach, node_cells = reach[keep], node_cells[keep]
-        node_start = np.hypot(*lattice.xy.reshape(-1, 2)[reach].T) / inp.step_m
+        anchor = (
+            (0.0, 0.0)
+            if inp.anchor_xy is None
+            else (float(inp.anchor_xy[0]), float(inp.anchor_xy[1]))
+        )
+        node_anchor = np.hypot(*(lattice.xy.reshape(-1, 2)[reach] - anchor).T) / inp.step_m
         if len(reach) == 0:
             return None
         yaw = float(inp.robot_yaw_rad)
@@ -214,11 +223,12 @@ class ViewpointPlanner:
             np.round(np.asarray(wrap_angle(turn * np.arange(cfg.headings) - yaw)) / turn)
         )
         moves_all = hops[reach]
-        start_moves = self._start_moves(inp.grid, inp.step_m)
+        start_moves = self._moves_from(inp.grid, inp.step_m, (0.0, 0.0))
+        anchor_moves = self._moves_from(inp.grid, inp.step_m, anchor)
         # The cost in actions, at least: the moves, two turns on the way, the anchor (a cone's
         # cells lie within its range of the node's cell: their distance from the start is at
         # least the node's less the range and a cell).
-        near_low = np.maximum(node_start - (self.range_m + res) / inp.step_m, 0.0)
+        near_low = np.maximum(node_anchor - (self.range_m + res) / inp.step_m, 0.0)
         low = moves_all + np.where(moves_all > 0, 2.0, 0.0) + cfg.anchor_weight * near_low
         # Viewpoints near a cell worth more than ``prior`` (or with a secondary score) may win
         # on value: they are all evaluated; the others only win on cost, nearest first.
@@ -265,9 +275,15 @@ class ViewpointPlanner:
             mi, hi = np.nonzero(valid)
             moves = moves_all[idx[mi]]
             cost = moves + np.where(moves > 0, 2.0, heading_turns[hi])
-            cost = cost + cfg.anchor_weight * cone.nearest(start_moves, mi, hi)
             vmax = cone.vmax[mi, hi]
-            level = np.where(vmax > cfg.prior + _TIE_EPS, vmax, cfg.prior)
+            above = vmax > cfg.prior + _TIE_EPS
+            level = np.where(above, vmax, cfg.prior)
+            # Views of evidence look near the start first; views of the prior only, near the
+            # anchor (the start too unless the input says otherwise).
+            near = cone.nearest(start_moves, mi, hi)
+            if anchor != (0.0, 0.0) and not above.all():
+                near = np.where(above, near, cone.nearest(anchor_moves, mi, hi))
+            cost = cost + cfg.anchor_weight * near
             keys = np.stack([-level, -cone.smax[mi, hi], cost, -cone.count[mi, hi]], axis=1)
             j = _lexbest(keys)
             key = tuple(float(x) for x in keys[j])
