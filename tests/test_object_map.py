@@ -564,3 +564,28 @@ def test_peaks_are_the_cells_that_can_reach_even_odds(
     left = np.setdiff1d(np.flatnonzero(covered.ravel()), cells)
     assert np.all(lo.ravel()[left] < 0)
     assert set(np.flatnonzero(covered.ravel() & (lo.ravel() >= 0))) <= set(cells.tolist())
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 4),
+    h=st.integers(1, 7),
+    w=st.integers(1, 7),
+    levels=st.integers(1, 4),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_argmax_rows_is_numpys_first_maximum_in_either_layout(
+    n: int, h: int, w: int, levels: int, seed: int
+) -> None:
+    """The per-column arg-max the map reads: ``np.argmax(axis=1)`` (the first of equal maxima,
+    few distinct values make ties) and the maxima, on a C-ordered ``(N, h, w)`` array and on
+    the proxy's ``(N, w, h)`` rows seen as ``(N, h, w)``."""
+    from connav.mapping.object_map import _argmax_rows
+
+    rng = np.random.default_rng(seed)
+    s = rng.integers(0, levels, size=(n, h, w)).astype(np.float32)
+    column_major = np.ascontiguousarray(s.transpose(0, 2, 1)).transpose(0, 2, 1)
+    for a in (s, column_major):
+        row, best = _argmax_rows(a)
+        assert np.array_equal(row, np.argmax(s, axis=1))
+        assert np.array_equal(best, s.max(axis=1))

@@ -274,3 +274,28 @@ def test_scores_split_over_two_threads_are_bit_for_bit(setup) -> None:  # type: 
             split = _RowSplit.split(runner.matcher, t, matrix, helper)
             assert split.shape == whole.shape == (len(t), len(matrix))
             assert np.array_equal(split, whole)
+
+
+def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  # type: ignore[no-untyped-def]
+    """``MapAnswers`` keeps its rows by (view, column, feature row); its maps equal those of
+    the views' cell scores in their own ``(views, h, w)`` layout, bit for bit, for every
+    target of the house (the dense path too)."""
+    runner, _target, folder = setup
+    from scipy.special import expit
+
+    proxy = StudentProxy(load_history(folder), runner.matcher)
+    answers, views = proxy.answers, proxy.answers.views
+    grid = views.grid
+    codes = proxy.codes
+    rows = codes.reshape(-1, codes.shape[-1])  # by (view, feature row, column)
+    for obj in runner.scene.targets:
+        unit = proxy._unit_code(runner.target_code(obj.id))
+        sims = runner.matcher.scores(unit, rows).reshape(codes.shape[:3])
+        cells, lo = views.peaks(sims)
+        expected = np.zeros(grid.rows * grid.cols, dtype=np.float32)
+        expected[cells] = expit(lo)
+        assert np.array_equal(answers.probabilities(unit[None])[0].ravel(), expected)
+        lo_all, covered = views.logodds(sims)
+        prob, cov = answers.dense_probability(unit)
+        assert np.array_equal(prob, expit(lo_all).astype(np.float32))
+        assert np.array_equal(cov, covered)

@@ -335,9 +335,11 @@ class ObjectMap:
 
 def _argmax_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``np.argmax(s, axis=1)`` and the maxima of ``(N, h, w)`` values (the first of equal
-    maxima)."""
-    best_row = np.argmax(s, axis=1)
-    return best_row, np.take_along_axis(s, best_row[:, None, :], axis=1)[:, 0]
+    maxima). Taken along the last axis of the ``(N, w, h)`` view: where the rows lie side by
+    side in memory (the proxy's layout, ``MapAnswers``) that is ~3x faster."""
+    t = s.swapaxes(1, 2)
+    best_row = np.argmax(t, axis=2)
+    return best_row, np.take_along_axis(t, best_row[..., None], axis=2)[..., 0]
 
 
 class StackedViews:
