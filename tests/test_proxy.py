@@ -287,6 +287,7 @@ def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  #
     answers, views = proxy.answers, proxy.answers.views
     grid = views.grid
     codes = proxy.codes
+    assert np.shares_memory(codes, answers._matrix)  # one copy of the codes, not two
     rows = codes.reshape(-1, codes.shape[-1])  # by (view, feature row, column)
     for obj in runner.scene.targets:
         unit = proxy._unit_code(runner.target_code(obj.id))

@@ -147,6 +147,12 @@ class MapAnswers:
         self._matrix = np.ascontiguousarray(codes.transpose(0, 2, 1, 3), dtype=np.float32)
         self._matrix = self._matrix.reshape(-1, d)
 
+    @property
+    def codes(self) -> np.ndarray:
+        """The codes ``(views, h, w, D)``, a view of the column-major rows (no copy)."""
+        n, h, w = self._shape
+        return self._matrix.reshape(n, w, h, -1).transpose(0, 2, 1, 3)
+
     def _grid_sims(self, sims: np.ndarray) -> np.ndarray:
         """One query's row scores as ``(views, h, w)``: a view of the column-major rows."""
         n, h, w = self._shape
@@ -211,10 +217,16 @@ class StudentProxy:
         xy = history.poses[:, :2]
         self.grid = GridSpec.covering(xy.min(axis=0), xy.max(axis=0), 0.1, margin_m)
         self.map_config = map_config or TEACHER_MAP_CONFIG
-        self.codes = self._codes()
+        codes = self._codes()
+        self._feature_grid = codes.shape[1:3]
         self.answers = MapAnswers(
-            matcher, self.codes, StackedViews(self.grid, self.map_config, self.geometries()), top_k
+            matcher, codes, StackedViews(self.grid, self.map_config, self.geometries()), top_k
         )
+
+    @property
+    def codes(self) -> np.ndarray:
+        """The history's cell codes ``(views, h, w, D)`` (a view of the answers' rows)."""
+        return self.answers.codes
 
     # ------------------------------------------------------------------ structuring
     def _cache_key(self) -> str:
@@ -229,7 +241,7 @@ class StudentProxy:
     def geometries(self) -> list[ViewGeometry]:
         """What each view covers on the proxy's grid (cached next to a history folder, keyed
         by its depth images, poses, camera, grid and map settings)."""
-        h, w = self.codes.shape[1:3]
+        h, w = self._feature_grid
         path = None
         if self.history.folder is not None and self.history.depth_paths is not None:
             key = hashlib.sha256()
