@@ -288,6 +288,11 @@ def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  #
     grid = views.grid
     codes = proxy.codes
     assert np.shares_memory(codes, answers._matrix)  # one copy of the codes, not two
+    # The map's tables per stacked entry: int32 cell and column, the seen-free flag twice,
+    # the run bits in one byte (7 feature rows) - 11 bytes, not the 36 of int64 / float64.
+    assert views._by_cell is not None
+    per_entry = sum(a.nbytes for a in (views._cells, views._seen_free, *views._by_cell[1:]))
+    assert per_entry / len(views._cells) <= 11
     rows = codes.reshape(-1, codes.shape[-1])  # by (view, feature row, column)
     for obj in runner.scene.targets:
         unit = proxy._unit_code(runner.target_code(obj.id))

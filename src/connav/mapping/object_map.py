@@ -386,9 +386,12 @@ class StackedViews:
         order = np.lexsort((dist, column))
         column, cells, dist = column[order], cells[order], dist[order]
         seen_free = dist < surf[order] - band
-        self._cells = cells
+        # The tables are kept in the smallest exact dtypes (a 1,000-view history: ~8 MB, not
+        # ~25): cells and columns as int32, the seen-free flag as bool, the run bits in uint8 (h <= 8).
+        index_type = np.int32 if max(size, len(geometries) * w) < 2**31 else np.int64
+        self._cells = cells.astype(index_type)
         # A seen-free cell that also gets a column's evidence gets that instead of −free.
-        self._free_back = np.where(seen_free, config.free_evidence, 0.0)
+        self._seen_free = seen_free
         self._free_lo = -config.free_evidence * np.bincount(cells[seen_free], minlength=size)
         self._covered = np.bincount(cells[seen_free], minlength=size) > 0
         groups = len(geometries) * w
@@ -412,13 +415,17 @@ class StackedViews:
             by_cell = np.argsort(cells, kind="stable")
             self._by_cell = (
                 np.searchsorted(cells[by_cell], np.arange(size + 1)),  # each cell's first entry
-                column[by_cell].astype(np.int64),
-                in_run[by_cell],
-                self._free_back[by_cell],
+                column[by_cell].astype(index_type),
+                in_run[by_cell].astype(np.uint8 if h <= 8 else np.uint16 if h <= 16 else np.uint32),
+                seen_free[by_cell],
             )
 
     def __len__(self) -> int:
         return len(self.block_range)
+
+    def _free_back(self, seen_free: np.ndarray) -> np.ndarray:
+        """What a seen-free entry gives back when a column's evidence replaces its −free."""
+        return np.where(seen_free, self.config.free_evidence, 0.0)
 
     def _g(self, sims: np.ndarray) -> np.ndarray:
         if self.config.calibration == "logit":  # no z-score: the spread is not needed
@@ -440,7 +447,7 @@ class StackedViews:
         length = self._run_len.ravel()[run]
         index = _concat_runs(self._run_start.ravel()[run], length)
         cells = self._cells[index]
-        weights = np.repeat(g, length) + self._free_back[index]
+        weights = np.repeat(g, length) + self._free_back(self._seen_free[index])
         lo = self._free_lo + np.bincount(cells, weights=weights, minlength=len(self._free_lo))
         covered = self._covered.copy()
         covered[cells] = True
@@ -464,12 +471,12 @@ class StackedViews:
         run = lifting * s.shape[1] + best_row[lifting]
         index = _concat_runs(self._run_start.ravel()[run], self._run_len.ravel()[run])
         cand = np.unique(self._cells[index])
-        first, column, in_run, free_back = self._by_cell
+        first, column, in_run, seen_free = self._by_cell
         count = first[cand + 1] - first[cand]
         entry = _concat_runs(first[cand], count)
         col = column[entry]
-        taken = ((in_run[entry] >> best_row[col].astype(np.uint32)) & 1).astype(bool)
-        terms = np.where(taken, g[col] + free_back[entry], 0.0)
+        taken = ((in_run[entry] >> best_row[col].astype(in_run.dtype)) & 1).astype(bool)
+        terms = np.where(taken, g[col] + self._free_back(seen_free[entry]), 0.0)
         owner = np.repeat(np.arange(len(cand)), count)
         lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
         return cand, lo.astype(np.float32)
