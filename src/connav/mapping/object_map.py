@@ -386,8 +386,9 @@ class StackedViews:
         order = np.lexsort((dist, column))
         column, cells, dist = column[order], cells[order], dist[order]
         seen_free = dist < surf[order] - band
-        # The tables are kept in the smallest exact dtypes (a 1,000-view history: ~8 MB, not
-        # ~25): cells and columns as int32, the seen-free flag as bool, the run bits in uint8 (h <= 8).
+        # The tables are kept in the smallest exact dtypes (a 1,000-view history: ~9 MB, not
+        # ~25): cells and columns as int32, the seen-free flag as bool, the run bits in one
+        # byte while h <= 8.
         index_type = np.int32 if max(size, len(geometries) * w) < 2**31 else np.int64
         self._cells = cells.astype(index_type)
         # A seen-free cell that also gets a column's evidence gets that instead of −free.
