@@ -334,12 +334,19 @@ class ObjectMap:
 
 
 def _argmax_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.argmax(s, axis=1)`` and the maxima of ``(N, h, w)`` values (the first of equal
-    maxima). Taken along the last axis of the ``(N, w, h)`` view: where the rows lie side by
-    side in memory (the proxy's layout, ``MapAnswers``) that is ~3x faster."""
-    t = s.swapaxes(1, 2)
-    best_row = np.argmax(t, axis=2)
-    return best_row, np.take_along_axis(t, best_row[..., None], axis=2)[..., 0]
+    """``np.argmax(s, axis=1)`` and the maxima of finite ``(N, h, w)`` values (the first of
+    equal maxima), in either memory layout: the maxima by ``h - 1`` element-wise passes over
+    the ``(N, w)`` slices, then the first row that holds each, from the last row up. On the
+    proxy's rows (``MapAnswers``: a column's ``h`` rows side by side) that is ~1.5x faster
+    than ``np.argmax`` along the short axis, which loops per column."""
+    h = s.shape[1]
+    best = s[:, 0, :].copy()
+    for k in range(1, h):
+        np.maximum(best, s[:, k, :], out=best)
+    row = np.full(best.shape, h - 1, dtype=np.intp)
+    for k in range(h - 2, -1, -1):
+        row = np.where(s[:, k, :] == best, k, row)
+    return row, best
 
 
 class StackedViews:
@@ -471,13 +478,20 @@ class StackedViews:
         lifting = np.flatnonzero(g >= 0)
         run = lifting * s.shape[1] + best_row[lifting]
         index = _concat_runs(self._run_start.ravel()[run], self._run_len.ravel()[run])
-        cand = np.unique(self._cells[index])
+        # The distinct cells, sorted: a boolean scatter does what np.unique would, no sort.
+        mark = np.zeros(self.grid.rows * self.grid.cols, dtype=bool)
+        mark[self._cells[index]] = True
+        cand = np.flatnonzero(mark)
         first, column, in_run, seen_free = self._by_cell
         count = first[cand + 1] - first[cand]
         entry = _concat_runs(first[cand], count)
         col = column[entry]
-        taken = ((in_run[entry] >> best_row[col].astype(in_run.dtype)) & 1).astype(bool)
-        terms = np.where(taken, g[col] + self._free_back(seen_free[entry]), 0.0)
+        taken = (in_run[entry] >> best_row.astype(in_run.dtype)[col]) & 1  # 0 or 1
+        # g + free_evidence where the entry was seen free, in float64 as _free_back adds it;
+        # times 0 where its column's best row does not take the cell (a sum of +-0 is 0).
+        terms = g.astype(np.float64)[col]
+        np.add(terms, self.config.free_evidence, out=terms, where=seen_free[entry])
+        terms *= taken
         owner = np.repeat(np.arange(len(cand)), count)
         lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
         return cand, lo.astype(np.float32)
