@@ -236,3 +236,32 @@ def test_cli_episode_run_bad_input(tmp_path: Path, house, args: list[str], messa
 
 def test_scene_fixture_is_a_scene(house) -> None:  # type: ignore[no-untyped-def]
     assert isinstance(house.scene, Scene)
+
+
+def test_the_robot_footprint_is_free_floor_near_the_grid_edge_too(runner: EpisodeRunner) -> None:
+    """Each observation sets the cells under the robot's disc (its radius, cell centres
+    within it) to at most -1 log-odds and leaves every other cell alone: at the map's
+    centre, across its corner (the part of the disc inside the grid), and off the grid."""
+    from connav.geometry import SE2, disk_cells
+    from connav.world.sim import Observation
+
+    target = runner.scene.targets[0].id
+    student = runner.run(target, "start", "wo_merge", 0, AgentConfig(max_steps=2)).student
+    grid, res_m = student.grid, student.grid.resolution_m
+    radius_cells = runner.config.robot.radius_m / res_m
+    no_return = np.zeros((runner.config.camera.height_px, runner.config.camera.width_px))
+    rows, cols = np.mgrid[0 : grid.rows, 0 : grid.cols]
+    whole = int(disk_cells(radius_cells).sum())
+    cases = {(grid.rows // 2, grid.cols // 2): whole, (0, grid.cols - 1): None, (-40, -40): 0}
+    for rc, n_under in cases.items():
+        xy = grid.cell_to_world(np.array([rc]))[0]
+        student.occupancy.logodds[:] = 5.0
+        student.trace.poses_own.append((float(xy[0]), float(xy[1]), 0.0))  # no trail to draw
+        student.observe(Observation(None, no_return, SE2(float(xy[0]), float(xy[1]), 0.0)))
+        under = np.hypot(rows - rc[0], cols - rc[1]) <= radius_cells + 1e-9
+        if n_under is None:  # the corner: a part of the disc
+            assert 0 < under.sum() < whole
+        else:
+            assert under.sum() == n_under
+        np.testing.assert_array_equal(student.occupancy.logodds[under], -1.0)
+        np.testing.assert_array_equal(student.occupancy.logodds[~under], 5.0)

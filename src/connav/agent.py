@@ -238,23 +238,35 @@ class Student:
     def _disk(self, radius_m: float) -> np.ndarray:
         return disk_cells(radius_m / self.grid.resolution_m)
 
-    def _stamp(self, mask: np.ndarray, disk: np.ndarray, xy: np.ndarray) -> None:
-        rc = self.grid.world_to_cell(xy[None])[0]
+    def _stamp(self, mask: np.ndarray, disk: np.ndarray, rc: np.ndarray) -> None:
+        """Set ``disk``'s cells in ``mask``, the disk centred on cell ``rc``."""
+        window = self._window(disk, rc)
+        if window is not None:
+            rows, cols, part = window
+            mask[rows, cols] |= part
+
+    def _window(self, disk: np.ndarray, rc: np.ndarray) -> tuple[slice, slice, np.ndarray] | None:
+        """The grid window of ``disk`` centred on cell ``rc`` and the disk's part inside the
+        grid (None when none is): what a disk touches, without a grid-sized mask."""
         n = disk.shape[0] // 2
-        r0, c0 = rc[0] - n, rc[1] - n
+        r0, c0 = int(rc[0]) - n, int(rc[1]) - n
         rs, cs = max(0, r0), max(0, c0)
         re, ce = min(self.grid.rows, r0 + disk.shape[0]), min(self.grid.cols, c0 + disk.shape[1])
-        if rs < re and cs < ce:
-            mask[rs:re, cs:ce] |= disk[rs - r0 : re - r0, cs - c0 : ce - c0]
+        if rs >= re or cs >= ce:
+            return None
+        return slice(rs, re), slice(cs, ce), disk[rs - r0 : re - r0, cs - c0 : ce - c0]
 
     # ------------------------------------------------------------------ sensing
     def observe(self, obs: Observation) -> None:
         self.occupancy.update(obs.depth_m, obs.pose)
         # The robot stands here: its footprint is free floor.
-        body = np.zeros(self.grid.shape, dtype=bool)
-        self._stamp(body, self._body_disk, obs.pose.xy)
-        self.occupancy.logodds[body] = np.minimum(self.occupancy.logodds[body], -1.0)
-        self._stamp(self.visited, self._visited_disk, obs.pose.xy)
+        here = self.grid.world_to_cell(obs.pose.xy[None])[0]
+        window = self._window(self._body_disk, here)
+        if window is not None:
+            rows, cols, part = window
+            body = self.occupancy.logodds[rows, cols]  # a view: written in place
+            body[part] = np.minimum(body[part], -1.0)
+        self._stamp(self.visited, self._visited_disk, here)
         prev = np.array(self.trace.poses_own[-1][:2]) if self.trace.poses_own else obs.pose.xy
         n = max(2, int(math.ceil(np.hypot(*(obs.pose.xy - prev)) / (self.grid.resolution_m / 4))))
         seg = prev + np.linspace(0.0, 1.0, n)[:, None] * (obs.pose.xy - prev)
