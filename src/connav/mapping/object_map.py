@@ -337,8 +337,8 @@ def _argmax_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``np.argmax(s, axis=1)`` and the maxima of finite ``(N, h, w)`` values (the first of
     equal maxima), in either memory layout: the maxima by ``h - 1`` element-wise passes over
     the ``(N, w)`` slices, then the first row that holds each, from the last row up. On the
-    proxy's rows (``MapAnswers``: a column's ``h`` rows side by side) that is ~1.5x faster
-    than ``np.argmax`` along the short axis, which loops per column."""
+    proxy's rows (``MapAnswers``: a column's ``h`` rows side by side) that measured 1.15-1.5x
+    faster than ``np.argmax`` along the short axis, which loops per column."""
     h = s.shape[1]
     best = s[:, 0, :].copy()
     for k in range(1, h):

@@ -142,8 +142,9 @@ class MapAnswers:
         n, h, w, d = codes.shape
         self._shape = (n, h, w)
         # Rows by (view, column, feature row): a query's scores then hold each column's h
-        # rows side by side in memory, where the map's per-column arg-max reads them (~3x
-        # faster than across strides; each row's score is the same dot product).
+        # rows side by side in memory, where the map's per-column arg-max reads them (measured
+        # 1.15-1.3x faster than in (view, row, column) order; each row's score is the same
+        # dot product).
         self._matrix = np.ascontiguousarray(codes.transpose(0, 2, 1, 3), dtype=np.float32)
         self._matrix = self._matrix.reshape(-1, d)
 
