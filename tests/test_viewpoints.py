@@ -428,6 +428,77 @@ def test_the_students_anchor_is_the_best_unswept_teacher_cell() -> None:
     fake.teacher_aligned = []
     assert SearchStudent._anchor(fake) is None  # type: ignore[arg-type]
     fake.teacher_aligned = [a, b]
-    fake.config = AgentConfig()  # the default: the start
-    assert fake.config.search.anchor == "start"
+    assert AgentConfig().search.anchor == "teacher"  # the default
+    fake.config = AgentConfig(search=SearchConfig(anchor="start"))
     assert SearchStudent._anchor(fake) is None  # type: ignore[arg-type]
+
+
+def _wall_with_a_door() -> dict[str, np.ndarray]:
+    """The room split along y = 2.0 (row 20) by a wall from its west end to x = 8.9: the one
+    way between the halves is the 1 m door at its east end (x 9.0-9.8). The robot's half
+    (south, rows 1-19) is mapped; the north half is unknown."""
+    maps = room([(20, c) for c in range(90)])
+    north = np.zeros(GRID.shape, dtype=bool)
+    north[21:-1, 1:-1] = True
+    maps["free"] = maps["free"] & ~north
+    maps["traversable"] = maps["traversable"] & ~north & (np.indices(GRID.shape)[0] < 18)
+    return maps
+
+
+def test_the_route_from_an_anchor_goes_through_the_door() -> None:
+    """``_route_moves`` by hand: from the anchor at (1.0, 3.0) (cell (30, 10), unknown space
+    north of the wall) to the cell (10, 10) straight south of it, the 8-connected way runs
+    through the door's west edge, cell (20, 90): twice 70 straight and 10 diagonal cells. A
+    wall cell is one step beyond its nearest open neighbour, and no cell is nearer by the
+    route than by the straight line."""
+    from connav.planning.viewpoints import _route_moves
+
+    maps = _wall_with_a_door()
+    swept = np.ones(GRID.shape, dtype=bool)
+    inp = make_input(maps, swept)
+    moves = _route_moves(inp, (1.0, 3.0))
+    per_cell = 0.1 / 0.25  # moves per cell
+    leg = 70 + 10 * math.sqrt(2)
+    assert moves[30, 10] == pytest.approx(0.0)
+    assert moves[10, 10] == pytest.approx(2 * leg * per_cell, rel=1e-6)
+    assert moves[30, 50] == pytest.approx(40 * per_cell, rel=1e-6)  # the same side: a line
+    # The wall cell (20, 50) from the north, where the anchor is: 9 diagonal cells and 30
+    # straight to its open neighbour (21, 49), and a diagonal step onto the wall.
+    assert moves[20, 50] == pytest.approx((30 + 10 * math.sqrt(2)) * per_cell, rel=1e-6)
+    rc = np.indices(GRID.shape)
+    straight = np.hypot(rc[0] - 30, rc[1] - 10) * per_cell
+    assert np.all(moves >= straight - 1e-4)
+
+
+def test_a_route_anchor_explores_by_the_door_a_straight_one_by_the_wall() -> None:
+    """Two unswept boxes in the robot's (south) half: one against the wall, 1.1 m straight
+    south of the anchor (north of the wall), one by the door. From the robot, as far to
+    drive either way, a straight-line anchor picks the box against the wall; the route
+    anchor the box by the door, the way to the anchor."""
+    maps = _wall_with_a_door()
+    west = [(17, 10), (17, 11), (18, 10), (18, 11)]  # (1.0, 1.7), behind the wall from it
+    east = [(10, 94), (10, 95), (11, 94), (11, 95)]  # (9.4, 1.0), beside the door
+    for r, c in west + east:
+        maps["occupied"][r, c] = True
+        maps["free"][r, c] = False
+    maps["traversable"] &= ~_grow(maps["occupied"], 2)
+    swept = np.ones(GRID.shape, dtype=bool)
+    for r, c in west + east:
+        swept[r, c] = False
+    rng = np.random.default_rng(0)
+    here = np.array([5.25, 1.0])
+
+    def chosen(distance: str) -> Viewpoint:
+        cfg = SearchConfig(min_new_cells=1, anchor_weight=4.0, anchor_distance=distance)
+        inp = make_input(maps, swept, robot_xy=here, anchor_xy=(1.0, 3.0))
+        vp = ViewpointPlanner(1.6, 40.0, cfg).choose(inp, rng)
+        assert vp is not None
+        return vp
+
+    by_line, by_route = chosen("straight"), chosen("route")
+    west_flat = {r * GRID.cols + c for r, c in west}
+    east_flat = {r * GRID.cols + c for r, c in east}
+    assert set(by_line.claimed.tolist()) & west_flat and by_line.xy[0] < 5.0
+    assert set(by_route.claimed.tolist()) & east_flat and by_route.xy[0] > 5.0
+    with pytest.raises(ConnavError, match="unknown anchor_distance 'manhattan'"):
+        SearchConfig(anchor_distance="manhattan")

@@ -22,6 +22,7 @@ IntArray = NDArray[np.int64]
 
 FACE_MOVES = ("useful", "always", "never")
 ANCHORS = ("start", "teacher")
+ANCHOR_DISTANCES = ("straight", "route")
 
 
 @dataclass(frozen=True)
@@ -37,10 +38,15 @@ class SearchConfig:
     # straight-line distance from the start [moves] of the nearest cell it would sweep (0:
     # only the robot's position counts).
     anchor_weight: float = 1.0
-    # Where views of the prior alone measure that distance from: "start", or "teacher": the
-    # aligned teacher maps' best unswept cell above ``prior`` while there is one (evidence no
-    # reachable view checks, behind a wall say; measured in docs/navigation.md, not default).
-    anchor: str = "start"
+    # Where views of the prior alone measure that distance from: "teacher", the aligned
+    # teacher maps' best unswept cell above ``prior`` while there is one (evidence that no
+    # reachable view checks, behind a wall say: explore towards it), else the start; or
+    # "start" always. Chosen on the validation houses, docs/navigation.md.
+    anchor: str = "teacher"
+    # How far a cell is from the teacher's anchor: "route", the shortest way round the walls
+    # of the current map (unknown space passable), or "straight", a line through them. The
+    # start's distance is always the straight line (the target lies 3.2 m from it so).
+    anchor_distance: str = "route"
     # Turn to face a move (so the detector looks where the robot goes): "useful" when the
     # cone ahead would check something, "always", or "never" (translate sideways/back).
     face_moves: str = "always"
@@ -54,6 +60,11 @@ class SearchConfig:
         if self.face_moves not in FACE_MOVES:
             raise ConnavError(
                 f"unknown face_moves {self.face_moves!r} (known: {', '.join(FACE_MOVES)})"
+            )
+        if self.anchor_distance not in ANCHOR_DISTANCES:
+            raise ConnavError(
+                f"unknown anchor_distance {self.anchor_distance!r} "
+                f"(known: {', '.join(ANCHOR_DISTANCES)})"
             )
         if self.anchor not in ANCHORS:
             raise ConnavError(f"unknown anchor {self.anchor!r} (known: {', '.join(ANCHORS)})")

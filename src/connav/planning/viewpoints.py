@@ -29,8 +29,10 @@ nearest cell it would sweep: look near the start first, from wherever that is se
 then the more cells of positive value it would sweep. Among viewpoints that would sweep
 nothing above ``prior``, the distance is measured from the input's ``anchor_xy`` instead
 when it has one (``SearchConfig.anchor``: where to explore towards when the evidence cannot
-be checked from any reachable view). A viewpoint
-that would sweep fewer than ``min_new_cells`` such cells is not a candidate unless no
+be checked from any reachable view), by default along the shortest way round the walls of
+the current map, unknown space taken as passable (``SearchConfig.anchor_distance``,
+:func:`_route_moves`): the way to evidence behind a wall is through the door, not the
+wall nearest to it. A viewpoint that would sweep fewer than ``min_new_cells`` such cells is not a candidate unless no
 viewpoint sweeps that many (then the leftovers: a small target may show only a few cells).
 The robot's own node is a candidate too: a turn in place wins whenever a turn checks as much
 as a drive.
@@ -53,6 +55,8 @@ import math
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import minimum_filter
+from skimage.graph import MCP_Geometric
 
 from connav.geometry import GridSpec, disk_cells, wrap_angle
 from connav.planning.search_space import (
@@ -224,7 +228,7 @@ class ViewpointPlanner:
         )
         moves_all = hops[reach]
         start_moves = self._moves_from(inp.grid, inp.step_m, (0.0, 0.0))
-        anchor_moves = self._moves_from(inp.grid, inp.step_m, anchor)
+        anchor_moves: np.ndarray | None = None  # made when first needed (below)
         # The cost in actions, at least: the moves, two turns on the way, the anchor (a cone's
         # cells lie within its range of the node's cell: their distance from the start is at
         # least the node's less the range and a cell).
@@ -279,10 +283,22 @@ class ViewpointPlanner:
             above = vmax > cfg.prior + _TIE_EPS
             level = np.where(above, vmax, cfg.prior)
             # Views of evidence look near the start first; views of the prior only, near the
-            # anchor (the start too unless the input says otherwise).
+            # anchor (the start too unless the input says otherwise). A view of the prior
+            # loses to any view of evidence, so its anchor term is needed only when neither
+            # this chunk nor the best so far has one (the route costs ~6 ms to make).
             near = cone.nearest(start_moves, mi, hi)
-            if anchor != (0.0, 0.0) and not above.all():
-                near = np.where(above, near, cone.nearest(anchor_moves, mi, hi))
+            if (
+                anchor != (0.0, 0.0)
+                and not above.any()
+                and (best is None or -best[0][0] <= cfg.prior + _TIE_EPS)
+            ):
+                if anchor_moves is None:
+                    anchor_moves = (
+                        _route_moves(inp, anchor)
+                        if cfg.anchor_distance == "route"
+                        else self._moves_from(inp.grid, inp.step_m, anchor)
+                    )
+                near = cone.nearest(anchor_moves, mi, hi)
             cost = cost + cfg.anchor_weight * near
             keys = np.stack([-level, -cone.smax[mi, hi], cost, -cone.count[mi, hi]], axis=1)
             j = _lexbest(keys)
@@ -337,6 +353,46 @@ def _near(mask: np.ndarray, cells: IntArray, radius_cells: float) -> np.ndarray:
     kernel = disk_cells(radius_cells).astype(np.uint8)
     grown = cv2.dilate(box, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     return grown[cells[:, 0] - r0, cells[:, 1] - c0].astype(bool)
+
+
+_SIDES = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=bool)
+_CORNERS = np.array([[1, 0, 1], [0, 0, 0], [1, 0, 1]], dtype=bool)
+
+#: A cell the map holds occupied costs this many free cells to cross: a way round is
+#: preferred up to ~100 m, and a wall cell still gets a finite distance.
+_WALL_COST = 1000.0
+
+
+def _route_moves(inp: SearchInput, xy: tuple[float, float]) -> np.ndarray:
+    """Each cell's distance [moves] from ``xy`` by the shortest way round the walls on the
+    current map (8-connected, free and unknown cells passable, occupied ones at
+    ``_WALL_COST``), over the box of the known cells and ``xy``; inf outside it. A lower
+    bound of it is the straight-line distance."""
+    grid = inp.grid
+    known = np.asarray(inp.occupied, dtype=bool) | np.asarray(inp.free, dtype=bool)
+    rc = grid.world_to_cell(np.asarray(xy, dtype=np.float64)[None])[0]
+    rows, cols = np.nonzero(known)
+    pad = 20  # the detector's range and a few cells: every cell a view would sweep
+    r0 = max(0, min(int(rows.min()) if len(rows) else rc[0], rc[0]) - pad)
+    r1 = min(grid.rows, max(int(rows.max()) if len(rows) else rc[0], rc[0]) + pad + 1)
+    c0 = max(0, min(int(cols.min()) if len(cols) else rc[1], rc[1]) - pad)
+    c1 = min(grid.cols, max(int(cols.max()) if len(cols) else rc[1], rc[1]) + pad + 1)
+    occ = np.asarray(inp.occupied, dtype=bool)[r0:r1, c0:c1]
+    costs = np.where(occ, _WALL_COST, 1.0)
+    start = (int(np.clip(rc[0], r0, r1 - 1)) - r0, int(np.clip(rc[1], c0, c1 - 1)) - c0)
+    costs[start] = 1.0
+    cum, _ = MCP_Geometric(costs, fully_connected=True).find_costs([start])
+    # A wall cell is as far as its nearest open neighbour and the step to it: a view of it
+    # needs to stand by it, not to cross it (entering it at _WALL_COST would put every
+    # surface ~50 m farther than the unknown space beside it).
+    open_cum = np.where(occ, np.inf, cum)
+    side = minimum_filter(open_cum, footprint=_SIDES, mode="constant", cval=np.inf) + 1.0
+    corner = minimum_filter(open_cum, footprint=_CORNERS, mode="constant", cval=np.inf)
+    beside = np.minimum(side, corner + math.sqrt(2.0))
+    cum = np.where(occ, np.minimum(cum, beside), cum)
+    out = np.full(grid.shape, np.inf, dtype=np.float32)
+    out[r0:r1, c0:c1] = cum * (grid.resolution_m / inp.step_m)
+    return out
 
 
 def _lexbest(keys: np.ndarray) -> int:
