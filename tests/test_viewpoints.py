@@ -449,8 +449,8 @@ def test_the_route_from_an_anchor_goes_through_the_door() -> None:
     """``_route_moves`` by hand: from the anchor at (1.0, 3.0) (cell (30, 10), unknown space
     north of the wall) to the cell (10, 10) straight south of it, the 8-connected way runs
     through the door's west edge, cell (20, 90): twice 70 straight and 10 diagonal cells. A
-    wall cell is one step beyond its nearest open neighbour, and no cell is nearer by the
-    route than by the straight line."""
+    wall cell is its nearest open neighbour's distance and the step to it, and no cell is
+    nearer by the route than by the straight line."""
     from connav.planning.viewpoints import _route_moves
 
     maps = _wall_with_a_door()
@@ -471,7 +471,7 @@ def test_the_route_from_an_anchor_goes_through_the_door() -> None:
 
 
 def test_a_route_anchor_explores_by_the_door_a_straight_one_by_the_wall() -> None:
-    """Two unswept boxes in the robot's (south) half: one against the wall, 1.1 m straight
+    """Two unswept boxes in the robot's (south) half: one against the wall, 1.2 m straight
     south of the anchor (north of the wall), one by the door. From the robot, as far to
     drive either way, a straight-line anchor picks the box against the wall; the route
     anchor the box by the door, the way to the anchor."""

@@ -45,7 +45,8 @@ class SearchConfig:
     anchor: str = "teacher"
     # How far a cell is from the teacher's anchor: "route", the shortest way round the walls
     # of the current map (unknown space passable), or "straight", a line through them. The
-    # start's distance is always the straight line (the target lies 3.2 m from it so).
+    # start's distance stays the straight line (the way round was measured for the teacher's
+    # cell only).
     anchor_distance: str = "route"
     # Turn to face a move (so the detector looks where the robot goes): "useful" when the
     # cone ahead would check something, "always", or "never" (translate sideways/back).

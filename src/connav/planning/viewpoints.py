@@ -32,8 +32,9 @@ when it has one (``SearchConfig.anchor``: where to explore towards when the evid
 be checked from any reachable view), by default along the shortest way round the walls of
 the current map, unknown space taken as passable (``SearchConfig.anchor_distance``,
 :func:`_route_moves`): the way to evidence behind a wall is through the door, not the
-wall nearest to it. A viewpoint that would sweep fewer than ``min_new_cells`` such cells is not a candidate unless no
-viewpoint sweeps that many (then the leftovers: a small target may show only a few cells).
+wall nearest to it. A viewpoint that would sweep fewer than ``min_new_cells`` such cells is
+not a candidate unless no viewpoint sweeps that many (then the leftovers: a small target
+may show only a few cells).
 The robot's own node is a candidate too: a turn in place wins whenever a turn checks as much
 as a drive.
 
