@@ -370,17 +370,18 @@ def _route_moves(inp: SearchInput, xy: tuple[float, float]) -> np.ndarray:
     ``_WALL_COST``), over the box of the known cells and ``xy``; inf outside it. A lower
     bound of it is the straight-line distance."""
     grid = inp.grid
-    known = np.asarray(inp.occupied, dtype=bool) | np.asarray(inp.free, dtype=bool)
     rc = grid.world_to_cell(np.asarray(xy, dtype=np.float64)[None])[0]
-    rows, cols = np.nonzero(known)
+    rc = np.clip(rc, 0, np.array(grid.shape) - 1)  # an anchor off the grid: its nearest cell
+    known = np.asarray(inp.occupied, dtype=bool) | np.asarray(inp.free, dtype=bool)
+    known[rc[0], rc[1]] = True  # the box holds the anchor
+    # The box by reductions along each axis (no index arrays), as OccupancyMap.traversable.
+    rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
     pad = 20  # the detector's range and a few cells: every cell a view would sweep
-    r0 = max(0, min(int(rows.min()) if len(rows) else rc[0], rc[0]) - pad)
-    r1 = min(grid.rows, max(int(rows.max()) if len(rows) else rc[0], rc[0]) + pad + 1)
-    c0 = max(0, min(int(cols.min()) if len(cols) else rc[1], rc[1]) - pad)
-    c1 = min(grid.cols, max(int(cols.max()) if len(cols) else rc[1], rc[1]) + pad + 1)
+    r0, r1 = max(0, rows[0] - pad), min(grid.rows, rows[-1] + pad + 1)
+    c0, c1 = max(0, cols[0] - pad), min(grid.cols, cols[-1] + pad + 1)
     occ = np.asarray(inp.occupied, dtype=bool)[r0:r1, c0:c1]
     costs = np.where(occ, _WALL_COST, 1.0)
-    start = (int(np.clip(rc[0], r0, r1 - 1)) - r0, int(np.clip(rc[1], c0, c1 - 1)) - c0)
+    start = (int(rc[0] - r0), int(rc[1] - c0))
     costs[start] = 1.0
     cum, _ = MCP_Geometric(costs, fully_connected=True).find_costs([start])
     # A wall cell is as far as its nearest open neighbour and the step to it: a view of it
