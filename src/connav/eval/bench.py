@@ -44,6 +44,50 @@ def _result(name: str, times: list[float], note: str = "") -> BenchResult:
     return BenchResult(name, len(times), statistics.median(times), min(times), max(times), note)
 
 
+def machine_reference(repeats: int, label: str = "") -> BenchResult:
+    """A fixed workload that no code of the project runs, timed as one: a pure-Python loop
+    (the interpreter), element-wise float64 arithmetic on 10^6 values (numpy), a float32
+    matrix-vector product over 25 MB (memory bandwidth), all on one thread, and a 512 x 512
+    float32 matrix product on two BLAS threads (whether the second core is free).
+    :func:`run_benchmarks` times it first and last: the machine's own speed in that hour, so
+    that two runs' rows compare only as far as their reference rows agree."""
+    import threadpoolctl
+
+    rng = np.random.default_rng(0)
+    values = rng.standard_normal(1_000_000)
+    matrix = rng.standard_normal((49_000, 128)).astype(np.float32)
+    vector = rng.standard_normal(128).astype(np.float32)
+    square = rng.standard_normal((512, 512)).astype(np.float32)
+
+    def loop() -> object:
+        return sum(i * i for i in range(50_000))
+
+    def arithmetic() -> object:
+        return float(np.sum(values * 1.5 + 2.0))
+
+    def matvec() -> object:
+        return matrix @ vector
+
+    def gemm() -> object:
+        return square @ square
+
+    # Each part under its BLAS thread limit, entered once: threadpoolctl's switch costs
+    # ~0.6 ms here, as much as the product.
+    work = {
+        "loop": (loop, 1),
+        "numpy": (arithmetic, 1),
+        "matvec": (matvec, 1),
+        "gemm 2 threads": (gemm, 2),
+    }
+    parts: dict[str, list[float]] = {}
+    for name, (fn, threads) in work.items():
+        with threadpoolctl.threadpool_limits(threads):
+            parts[name] = time_it(fn, repeats)
+    total = [sum(times) for times in zip(*parts.values(), strict=True)]
+    note = ", ".join(f"{k} {statistics.median(v):.2f}" for k, v in parts.items())
+    return _result(f"machine reference{label}", total, f"medians ms: {note}")
+
+
 def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> list[BenchResult]:
     from connav.perception.backbones import make_backbone
     from connav.world.houses import generate_house
@@ -51,7 +95,7 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
     from connav.world.render import Renderer
 
     cfg = WorldConfig()
-    results: list[BenchResult] = []
+    results: list[BenchResult] = [machine_reference(repeats, ", at the start")]
     gen_repeats = 2 if quick else 5
     holder: dict[str, object] = {}
 
@@ -129,6 +173,7 @@ def run_benchmarks(seed: int = 0, repeats: int = 20, quick: bool = False) -> lis
     results.append(gym_benchmark(scene, 3 if quick else 5))
     results.extend(_proxy_benchmarks(scene, quick))
     results.extend(_sweep_benchmarks(scene, quick))
+    results.append(machine_reference(repeats, ", at the end"))
     return results
 
 
