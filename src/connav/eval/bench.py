@@ -45,12 +45,14 @@ def _result(name: str, times: list[float], note: str = "") -> BenchResult:
 
 
 def machine_reference(repeats: int, label: str = "") -> BenchResult:
-    """A fixed workload that no code of the project runs, timed as one: a pure-Python loop
-    (the interpreter), element-wise float64 arithmetic on 10^6 values (numpy), a float32
+    """A fixed workload that no code of the project runs: a pure-Python loop (the
+    interpreter), element-wise float64 arithmetic on 10^6 values (numpy), a float32
     matrix-vector product over 25 MB (memory bandwidth), all on one thread, and a 512 x 512
-    float32 matrix product on two BLAS threads (whether the second core is free).
-    :func:`run_benchmarks` times it first and last: the machine's own speed in that hour, so
-    that two runs' rows compare only as far as their reference rows agree."""
+    float32 matrix product on two BLAS threads (whether the second core is free). Each part
+    is timed ``repeats`` times on its own; the row's times are the parts' sums, repeat by
+    repeat, and the note gives each part's median. :func:`run_benchmarks` times it first and
+    last: the machine's own speed in that hour, so that two runs' rows compare only as far as
+    their reference rows agree."""
     import threadpoolctl
 
     rng = np.random.default_rng(0)
@@ -71,8 +73,8 @@ def machine_reference(repeats: int, label: str = "") -> BenchResult:
     def gemm() -> object:
         return square @ square
 
-    # Each part under its BLAS thread limit, entered once: threadpoolctl's switch costs
-    # ~0.6 ms here, as much as the product.
+    # Each part under its BLAS thread limit, entered once per part: threadpoolctl's switch
+    # costs ~0.6 ms here, 40 % of the product's time.
     work = {
         "loop": (loop, 1),
         "numpy": (arithmetic, 1),
