@@ -224,27 +224,29 @@ def test_the_shipped_heads_by_name() -> None:
 
 
 def test_scores_of_many_targets_are_each_target_s_scores() -> None:
-    """One matrix product for B targets: each row is :meth:`scores` of that target to float
-    rounding, exactly for one target; shapes checked."""
+    """Cell codes as the columns of a ``(D, N)`` matrix: each target's row is :meth:`scores`
+    of that target to float rounding; shapes checked."""
     head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=4, colour_bins=0))
     rng = np.random.default_rng(3)
     cells = rng.standard_normal((5, 3, 2, 4)).astype(np.float32)
     targets = rng.standard_normal((6, 4)).astype(np.float32)
-    many = head.scores_many(targets, cells)
-    assert many.shape == (6, 5, 3, 2) and many.dtype == np.float32
+    many = head.scores_columns(targets, cells.reshape(-1, 4).T)
+    assert many.shape == (6, 30) and many.dtype == np.float32
     for t, got in zip(targets, many, strict=True):
-        np.testing.assert_allclose(got, head.scores(t, cells), rtol=1e-5, atol=1e-5)
-    assert np.array_equal(head.scores_many(targets[:1], cells)[0], head.scores(targets[0], cells))
+        np.testing.assert_allclose(got, head.scores(t, cells).ravel(), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match=r"\(B, D\)"):
-        head.scores_many(targets[0], cells)
+        head.scores_columns(targets[0], cells.reshape(-1, 4).T)
     with pytest.raises(ValueError, match="length 4"):
-        head.scores_many(np.zeros((2, 3)), cells)
+        head.scores_columns(np.zeros((2, 3)), np.zeros((3, 7)))
+    with pytest.raises(ValueError, match="length 4"):
+        head.scores_columns(targets, cells.reshape(-1, 4))  # (N, D): the wrong side
 
 
-def test_scores_of_many_targets_over_many_blocks_are_bit_for_bit(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """The proxy's layout, cell codes as one ``(cells, D)`` matrix: every target's row of
-    :meth:`scores_many` equals :meth:`scores` of that target bit for bit, over cells that fill
-    several blocks and a partial last one, with the shipped block size and a small one."""
+def test_scores_of_a_target_do_not_depend_on_the_batch_or_a_split(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Over cells that fill several blocks and a partial last one, with the shipped block
+    size and a small one: a target's row of :meth:`scores_columns` is the same bit for bit
+    alone, in any batch, and over the cells split at a block boundary; and equals the dot
+    products in float64 to float32 rounding."""
     from connav.perception import cellhead
 
     head = CellHead(CellHeadConfig(in_dim=16, hidden_dim=8, out_dim=128, colour_bins=0))
@@ -252,11 +254,27 @@ def test_scores_of_many_targets_over_many_blocks_are_bit_for_bit(monkeypatch) ->
         head.log_scale.fill_(math.log(7.3))
         head.bias.fill_(1.7)
     rng = np.random.default_rng(11)
-    cells = rng.standard_normal((3 * cellhead.SCORE_BLOCK_ROWS + 77, 128)).astype(np.float32)
+    n = 3 * cellhead.SCORE_BLOCK_CELLS + 77
+    cells = rng.standard_normal((128, n)).astype(np.float32)
+    cells /= np.linalg.norm(cells, axis=0, keepdims=True)
     targets = rng.standard_normal((5, 128)).astype(np.float32)
-    for rows in (cellhead.SCORE_BLOCK_ROWS, 64):
-        monkeypatch.setattr(cellhead, "SCORE_BLOCK_ROWS", rows)
-        many = head.scores_many(targets, cells)
-        assert many.shape == (5, len(cells))
-        for t, got in zip(targets, many, strict=True):
-            assert np.array_equal(got, head.scores(t, cells))
+    targets /= np.linalg.norm(targets, axis=1, keepdims=True)
+    scale = float(head.log_scale.detach().exp())
+    exact = scale * (targets.astype(np.float64) @ cells.astype(np.float64)) - 1.7
+    for block in (cellhead.SCORE_BLOCK_CELLS, 64):
+        monkeypatch.setattr(cellhead, "SCORE_BLOCK_CELLS", block)
+        many = head.scores_columns(targets, cells)
+        assert many.shape == (5, n)
+        np.testing.assert_allclose(many, exact, rtol=0, atol=1e-5)
+        cut = 2 * block
+        halves = np.concatenate(
+            [
+                head.scores_columns(targets, cells[:, :cut]),
+                head.scores_columns(targets, cells[:, cut:]),
+            ],
+            axis=1,
+        )
+        assert np.array_equal(halves, many)
+        for k in range(len(targets)):
+            assert np.array_equal(head.scores_columns(targets[k : k + 1], cells)[0], many[k])
+            assert np.array_equal(head.scores_columns(targets[k:][::-1], cells)[-1], many[k])

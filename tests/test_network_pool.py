@@ -541,25 +541,26 @@ def test_a_lone_request_may_take_the_idle_core(workers, spare) -> None:  # type:
 
 
 def test_a_split_answer_is_the_in_process_answer(proxy, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """With a core to spare the proxy scores the history's rows in two threads (here on a
-    history small enough that every query is split): every served reply is the in-process
+    """With a core to spare the proxy scores the history's cells in two threads (here with
+    blocks small enough that every query is split): every served reply is the in-process
     one byte for byte, and the queries were split."""
+    from connav.perception import cellhead
     from connav.transfer import proxy as proxy_module
     from connav.transfer.messages import ObjectMapQuery, encode
 
     codes = proxy.matcher.target_code(proxy.history.rgb[:4])
     queries = [encode(ObjectMapQuery(i + 1, code=c)) for i, c in enumerate(codes)]
+    monkeypatch.setattr(cellhead, "SCORE_BLOCK_CELLS", 8)
     expected = [proxy.handle(q) for q in queries]  # in process: not split (no worker)
-    monkeypatch.setattr(proxy_module._RowSplit, "MIN_ROWS", 1)
-    monkeypatch.setattr(proxy_module, "SCORE_BLOCK_ROWS", 8)
+    monkeypatch.setattr(proxy_module._ScoreSplit, "MIN_BLOCKS", 1)
     splits = []
-    split = proxy_module._RowSplit.split
+    split = proxy_module._ScoreSplit.split
 
     def counted(*args: Any) -> np.ndarray:
         splits.append(1)
         return split(*args)
 
-    monkeypatch.setattr(proxy_module._RowSplit, "split", staticmethod(counted))
+    monkeypatch.setattr(proxy_module._ScoreSplit, "split", staticmethod(counted))
     with ProxyServer(proxy, "tcp://127.0.0.1:0", workers=2) as server:
         assert server.endpoint is not None
         with ZmqTransport(server.endpoint, timeout_s=30.0, retries=0) as t:

@@ -229,7 +229,7 @@ def test_a_damaged_geometry_cache_is_made_again(setup) -> None:  # type: ignore[
 def test_a_batch_of_requests_gets_each_request_s_reply(setup) -> None:  # type: ignore[no-untyped-def]
     """``handle_many``: object-map queries by code answered together, everything else one by
     one, replies in the requests' order; each byte for byte the reply of ``handle`` (the
-    batch's scores are each target's own matrix-vector products, ``CellHead.scores_many``)."""
+    batch's scores are each target's own matrix-vector products, ``CellHead.scores_columns``)."""
     runner, _target, folder = setup
     history = load_history(folder)
     proxy = StudentProxy(history, runner.matcher)
@@ -253,33 +253,34 @@ def test_a_batch_of_requests_gets_each_request_s_reply(setup) -> None:  # type: 
 
 
 def test_scores_split_over_two_threads_are_bit_for_bit(setup) -> None:  # type: ignore[no-untyped-def]
-    """A served query with a core to spare scores the rows from a block boundary on in a
-    helper thread: the scores equal one product's bit for bit, for one target and several,
+    """A served query with a core to spare scores the cells from a block boundary on in a
+    helper thread: the scores equal the unsplit ones bit for bit, for one target and several,
     over a matrix that is not a whole number of blocks, on one BLAS thread (as served)."""
     from concurrent.futures import ThreadPoolExecutor
 
     import threadpoolctl
 
-    from connav.perception.cellhead import SCORE_BLOCK_ROWS
-    from connav.transfer.proxy import _RowSplit
+    from connav.perception.cellhead import SCORE_BLOCK_CELLS
+    from connav.transfer.proxy import _ScoreSplit
 
     runner, _target, _folder = setup
     rng = np.random.default_rng(5)
-    matrix = rng.standard_normal((3 * SCORE_BLOCK_ROWS + 77, 128)).astype(np.float32)
-    matrix /= np.linalg.norm(matrix, axis=1, keepdims=True)
+    columns = rng.standard_normal((128, 3 * SCORE_BLOCK_CELLS + 77)).astype(np.float32)
+    columns /= np.linalg.norm(columns, axis=0, keepdims=True)
     targets = rng.standard_normal((3, 128)).astype(np.float32)
     with threadpoolctl.threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(1) as helper:
         for t in (targets[:1], targets):
-            whole = runner.matcher.scores_many(t, matrix)
-            split = _RowSplit.split(runner.matcher, t, matrix, helper)
-            assert split.shape == whole.shape == (len(t), len(matrix))
+            whole = runner.matcher.scores_columns(t, columns)
+            split = _ScoreSplit.split(runner.matcher, t, columns, helper)
+            assert split.shape == whole.shape == (len(t), columns.shape[1])
             assert np.array_equal(split, whole)
 
 
 def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  # type: ignore[no-untyped-def]
-    """``MapAnswers`` keeps its rows by (view, column, feature row); its maps equal those of
-    the views' cell scores in their own ``(views, h, w)`` layout, bit for bit, for every
-    target of the house (the dense path too)."""
+    """``MapAnswers`` keeps its cells by (view, column, feature row): its scores equal the
+    views' cell scores in their own ``(views, h, w)`` layout (``scores``, another product)
+    to float rounding, and its maps are those of its scores read in that layout, bit for
+    bit, for every target of the house (the dense path too)."""
     runner, _target, folder = setup
     from scipy.special import expit
 
@@ -287,7 +288,7 @@ def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  #
     answers, views = proxy.answers, proxy.answers.views
     grid = views.grid
     codes = proxy.codes
-    assert np.shares_memory(codes, answers._matrix)  # one copy of the codes, not two
+    assert np.shares_memory(codes, answers._columns)  # one copy of the codes, not two
     # The map's tables per stacked entry: int32 cell and column, the seen-free flag twice,
     # the run bits in one byte (7 feature rows) - 11 bytes, not the 36 of int64 / float64.
     assert views._by_cell is not None
@@ -296,7 +297,9 @@ def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  #
     rows = codes.reshape(-1, codes.shape[-1])  # by (view, feature row, column)
     for obj in runner.scene.targets:
         unit = proxy._unit_code(runner.target_code(obj.id))
-        sims = runner.matcher.scores(unit, rows).reshape(codes.shape[:3])
+        own = runner.matcher.scores(unit, rows).reshape(codes.shape[:3])
+        sims = answers._grid_sims(runner.matcher.scores_columns(unit[None], answers._columns)[0])
+        np.testing.assert_allclose(sims, own, rtol=0, atol=1e-4)
         cells, lo = views.peaks(sims)
         expected = np.zeros(grid.rows * grid.cols, dtype=np.float32)
         expected[cells] = expit(lo)

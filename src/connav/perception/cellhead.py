@@ -57,8 +57,9 @@ DEFAULT_HEAD = "colour"
 _FORMAT = 1
 
 
-#: Cells per block of :meth:`CellHead.scores_many` (the fastest of 256 to 2,048 measured).
-SCORE_BLOCK_ROWS = 1024
+#: Cells per block of :meth:`CellHead.scores_columns` (of 512 to 8,192 measured, 4,096 and
+#: 8,192 the fastest for one target and for eight).
+SCORE_BLOCK_CELLS = 4096
 
 
 @dataclass(frozen=True)
@@ -147,37 +148,40 @@ class CellHead(nn.Module):
         scale = float(self.log_scale.detach().exp())
         return (scale * (c @ t) - float(self.bias.detach())).astype(np.float32)
 
-    def scores_many(self, target_codes: np.ndarray, cell_codes: np.ndarray) -> np.ndarray:
-        """``(B, N, h, w)`` logits of ``B`` target codes ``(B, D)`` against cell codes
-        ``(N, h, w, D)``: :meth:`scores` of each, reading the cell codes from memory once.
-        The codes go through in blocks of ``SCORE_BLOCK_ROWS`` cells (512 KB at D = 128: in
-        a core's cache) and each block gets the ``B`` matrix-vector products, so that a
-        row's sum is the one :meth:`scores` makes of the codes as one ``(cells, D)`` matrix
-        (the proxy's layout): equal bit for bit there, to float rounding for other shapes.
-        One matrix product of all ``B`` reads the codes once too, but BLAS packs the whole
-        25 MB operand of a 1,000-view history first: 8 targets on one thread took 8.5 ms so,
-        5.7 ms in blocks, 12.6 ms one by one (AMD EPYC with AVX-512)."""
+    def scores_columns(self, target_codes: np.ndarray, columns: np.ndarray) -> np.ndarray:
+        """``(B, N)`` float32 logits of ``B`` target codes ``(B, D)`` against ``N`` cell codes
+        held as the columns of a ``(D, N)`` matrix (the proxy's layout): :meth:`scores` of
+        each target to float rounding.
+
+        Each target gets its own matrix-vector products, one per block of
+        ``SCORE_BLOCK_CELLS`` columns, so its row is the same bit for bit whatever else is in
+        the batch and however the columns are split at a block boundary (the served proxy
+        relies on both). The target code times the ``(D, N)`` matrix is BLAS's untransposed
+        product, which streams the matrix and runs along the cells: on the AMD EPYC with AVX2
+        one target over a 1,000-view history's 49,000 cells took 0.5 ms so, against 1.3-1.4 ms
+        for the ``(N, D)`` matrix times the code (a dot product per cell), and eight targets
+        3.6-4.2 ms against 10 ms (one BLAS thread). A matrix product of all ``B`` at once is
+        faster still (2.7 ms for eight) but sums in an order that depends on ``B``."""
         t = np.asarray(target_codes, dtype=np.float32)
-        if t.ndim != 2:
-            raise ValueError(f"target codes must be (B, D), got {t.shape}")
-        if len(t) == 1:
-            return self.scores(t[0], cell_codes)[None]
-        c = np.asarray(cell_codes, dtype=np.float32)
-        if t.shape[1] != self.config.out_dim or c.shape[-1:] != (self.config.out_dim,):
+        c = np.asarray(columns, dtype=np.float32)
+        if t.ndim != 2 or c.ndim != 2:
+            raise ValueError(
+                f"target codes must be (B, D) and cells (D, N), got {t.shape}, {c.shape}"
+            )
+        if t.shape[1] != self.config.out_dim or len(c) != self.config.out_dim:
             raise ValueError(
                 f"codes must have length {self.config.out_dim}: targets {t.shape}, cells {c.shape}"
             )
-        flat = np.ascontiguousarray(c.reshape(-1, c.shape[-1]))
-        out = np.empty((len(t), len(flat)), dtype=np.float32)
-        step = SCORE_BLOCK_ROWS
-        for a in range(0, len(flat), step):
-            block = flat[a : a + step]
+        out = np.empty((len(t), c.shape[1]), dtype=np.float32)
+        step = SCORE_BLOCK_CELLS
+        for a in range(0, c.shape[1], step):
+            block = c[:, a : a + step]
             for b in range(len(t)):
-                np.matmul(block, t[b], out=out[b, a : a + step])
+                np.matmul(t[b], block, out=out[b, a : a + step])
         # The same float32 operations as scores' scale * (c @ t) - bias.
         out *= float(self.log_scale.detach().exp())
         out -= float(self.bias.detach())
-        return out.reshape((len(t), *c.shape[:-1]))
+        return out
 
     def _check(self, x: torch.Tensor | np.ndarray, ndim: int, what: str) -> torch.Tensor:
         t = torch.as_tensor(x, dtype=torch.float32)
@@ -370,9 +374,9 @@ class CellMatcher:
         """``(N, h, w)`` logits, see :meth:`CellHead.scores`."""
         return self.head.scores(target_code, view_codes)
 
-    def scores_many(self, target_codes: np.ndarray, view_codes: np.ndarray) -> np.ndarray:
-        """``(B, N, h, w)`` logits, see :meth:`CellHead.scores_many`."""
-        return self.head.scores_many(target_codes, view_codes)
+    def scores_columns(self, target_codes: np.ndarray, columns: np.ndarray) -> np.ndarray:
+        """``(B, N)`` logits of cell codes held as columns, see :meth:`CellHead.scores_columns`."""
+        return self.head.scores_columns(target_codes, columns)
 
 
 def _batch(images: np.ndarray) -> np.ndarray:

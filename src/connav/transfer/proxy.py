@@ -45,7 +45,8 @@ from connav.mapping.object_map import (
 )
 from connav.mapping.peaks import find_peaks, peak_table
 from connav.mapping.summary import summarize
-from connav.perception.cellhead import SCORE_BLOCK_ROWS, CellMatcher
+from connav.perception import cellhead
+from connav.perception.cellhead import CellMatcher
 from connav.transfer import verbal
 from connav.transfer.images import MAX_IMAGE_SIDE_PX, ImageError, decode_image, encode_image
 from connav.transfer.localizers import LocalizeResult
@@ -88,46 +89,50 @@ class Localizer(Protocol):
     def localize(self, image: np.ndarray) -> LocalizeResult: ...
 
 
-class _RowSplit:
-    """A query with a core to spare splits its scores over two threads by rows.
+class _ScoreSplit:
+    """A query with a core to spare splits its scores over two threads by cells.
 
     A server with several workers holds numpy's BLAS on one thread (the workers are the
     parallelism, ``connav.transfer.workers``), so one student's query alone would leave the
-    second core idle through its matrix-vector product, the answer's largest part. When the
+    second core idle through its matrix-vector products, the answer's largest part. When the
     server has a core to spare (:func:`~connav.transfer.workers.spare_core`: another worker
-    idle, no request waiting) the rows from a block boundary near the middle on go to its
-    helper thread (numpy releases the GIL). Every row's sum is the one the whole product
-    makes, so the scores are equal bit for bit (tested)."""
+    idle, no request waiting) the cells from a block boundary near the middle on go to its
+    helper thread (numpy releases the GIL). Each block is its own product either way, so the
+    scores are equal bit for bit (tested)."""
 
-    MIN_ROWS = 4 * SCORE_BLOCK_ROWS  # below this a thread hand-off costs more than it saves
+    MIN_BLOCKS = 2  # below this a thread hand-off costs more than it saves
 
     @classmethod
-    def scores(cls, matcher: CellMatcher, codes: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-        """``matcher.scores_many(codes, matrix)``, split when a core is spare."""
-        helper = spare_core() if len(matrix) >= cls.MIN_ROWS else None
+    def scores(cls, matcher: CellMatcher, codes: np.ndarray, columns: np.ndarray) -> np.ndarray:
+        """``matcher.scores_columns(codes, columns)``, split when a core is spare."""
+        big = columns.shape[1] >= cls.MIN_BLOCKS * cellhead.SCORE_BLOCK_CELLS
+        helper = spare_core() if big else None
         if helper is None:
-            return matcher.scores_many(codes, matrix)
-        return cls.split(matcher, codes, matrix, helper)
+            return matcher.scores_columns(codes, columns)
+        return cls.split(matcher, codes, columns, helper)
 
     @staticmethod
     def split(
-        matcher: CellMatcher, codes: np.ndarray, matrix: np.ndarray, helper: Executor
+        matcher: CellMatcher, codes: np.ndarray, columns: np.ndarray, helper: Executor
     ) -> np.ndarray:
-        """``matcher.scores_many(codes, matrix)``, the second half of the rows on ``helper``."""
-        cut = max(len(matrix) // 2 // SCORE_BLOCK_ROWS, 1) * SCORE_BLOCK_ROWS
+        """``matcher.scores_columns(codes, columns)``, the second half of the cells (from a
+        block boundary) on ``helper``."""
+        block = cellhead.SCORE_BLOCK_CELLS
+        cut = max(columns.shape[1] // 2 // block, 1) * block
         try:
-            rest = helper.submit(matcher.scores_many, codes, matrix[cut:])
+            rest = helper.submit(matcher.scores_columns, codes, columns[:, cut:])
         except RuntimeError:  # the server is stopping: its helper takes nothing more
-            return matcher.scores_many(codes, matrix)
-        first = matcher.scores_many(codes, matrix[:cut])
+            return matcher.scores_columns(codes, columns)
+        first = matcher.scores_columns(codes, columns[:, :cut])
         return np.concatenate([first, rest.result()], axis=1)
 
 
 class MapAnswers:
     """The object map of any target over one history, from what was computed once for all
     targets: the view codes as one ``(views × cells, D)`` matrix and the views' stacked
-    geometry (:class:`~connav.mapping.object_map.StackedViews`). A query is one
-    matrix-vector product (the head's scores of every view cell), a clip (the evidence), a
+    geometry (:class:`~connav.mapping.object_map.StackedViews`). A query is the target
+    code times the codes' ``(D, views × cells)`` matrix (the head's scores of every view
+    cell, ``CellHead.scores_columns``), a clip (the evidence), a
     gather-and-add over the cells that can reach even odds (``StackedViews.peaks``), and
     the top ``top_k`` cells."""
 
@@ -141,31 +146,31 @@ class MapAnswers:
         self.top_k = top_k
         n, h, w, d = codes.shape
         self._shape = (n, h, w)
-        # Rows by (view, column, feature row): a query's scores then hold each column's h
-        # rows side by side in memory, where the map's per-column arg-max reads them (measured
-        # 1.15-1.3x faster than in (view, row, column) order; each row's score is the same
-        # dot product).
-        self._matrix = np.ascontiguousarray(codes.transpose(0, 2, 1, 3), dtype=np.float32)
-        self._matrix = self._matrix.reshape(-1, d)
+        # The codes as the columns of one (D, cells) matrix, the fast side of the product
+        # (CellHead.scores_columns); the cells by (view, column, feature row): a query's
+        # scores then hold each column's h rows side by side in memory, where the map's
+        # per-column arg-max reads them (measured 1.15-1.3x faster than (view, row, column)).
+        self._columns = np.ascontiguousarray(codes.transpose(3, 0, 2, 1), dtype=np.float32)
+        self._columns = self._columns.reshape(d, -1)
 
     @property
     def codes(self) -> np.ndarray:
-        """The codes ``(views, h, w, D)``, a view of the column-major rows (no copy)."""
+        """The codes ``(views, h, w, D)``, a view of the matrix's columns (no copy)."""
         n, h, w = self._shape
-        return self._matrix.reshape(n, w, h, -1).transpose(0, 2, 1, 3)
+        return self._columns.reshape(-1, n, w, h).transpose(1, 3, 2, 0)
 
     def _grid_sims(self, sims: np.ndarray) -> np.ndarray:
-        """One query's row scores as ``(views, h, w)``: a view of the column-major rows."""
+        """One query's scores (by view, column, feature row) as ``(views, h, w)``, a view."""
         n, h, w = self._shape
         return sims.reshape(n, w, h).transpose(0, 2, 1)
 
     def probabilities(self, unit_codes: np.ndarray) -> list[np.ndarray]:
         """The object maps of ``B`` unit target codes ``(B, D)`` (checked by the caller) as
         ``(rows, cols)`` float32 probability grids, every cell that cannot reach even odds
-        at 0. The head's scores of all ``B`` read the history's codes from memory once
-        (``CellHead.scores_many``), each equal to one query's bit for bit."""
+        at 0. The head's scores of all ``B`` go through the history's codes block by block
+        (``CellHead.scores_columns``), each equal to one query's bit for bit."""
         codes = np.asarray(unit_codes, dtype=np.float32)
-        all_sims = _RowSplit.scores(self.matcher, codes, self._matrix)
+        all_sims = _ScoreSplit.scores(self.matcher, codes, self._columns)
         grid = self.views.grid
         out = []
         for sims in all_sims:
@@ -183,7 +188,7 @@ class MapAnswers:
         probability, below even odds too (``StackedViews.logodds``, the full path), and the
         ``(rows, cols)`` mask of the cells some view covers (the others: no information)."""
         code = np.asarray(unit_code, dtype=np.float32)[None]
-        sims = _RowSplit.scores(self.matcher, code, self._matrix)[0]
+        sims = _ScoreSplit.scores(self.matcher, code, self._columns)[0]
         lo, covered = self.views.logodds(self._grid_sims(sims))
         return expit(lo).astype(np.float32), covered
 
