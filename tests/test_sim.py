@@ -383,6 +383,28 @@ def test_the_true_pose_of_a_scaled_lossy_view_is_found(tiny: World) -> None:
     assert sim.true_pose_of_view(noise) is None
 
 
+def test_the_true_pose_of_a_textured_lossy_view_is_found(house: World) -> None:
+    """A textured view of house 0 (a student's start, looking into a furnished corner) whose
+    pixels a JPEG 90 or WebP 75 round trip moves by more than 8 grey levels on average: its
+    true pose is still found (the block means agree), for each view of the look-around."""
+    from connav.transfer.images import ImageEncoding, decode_image
+
+    sim = sim_of(house)
+    start = SE2(15.25, 0.95, math.radians(90))
+    views = [sim.reset(start)]
+    poses = [sim.true_pose_world()]
+    for _ in range(7):
+        views.append(sim.step("turn_left"))
+        poses.append(sim.true_pose_world())
+    worst = 0.0
+    for obs, pose in zip(views, poses, strict=True):
+        for enc in (ImageEncoding(75, None, "webp"), ImageEncoding()):
+            sent = decode_image(enc.encode(obs.rgb))
+            worst = max(worst, float(np.abs(sent.astype(np.int16) - obs.rgb).mean()))
+            assert sim.true_pose_of_view(sent) == pose, (pose, enc)
+    assert worst > 8.0  # the case this test is for: beyond the old pixel tolerance
+
+
 def test_the_render_cache_gives_the_renders_of_the_same_pose() -> None:
     """Same pose (bit for bit): the cached arrays, read-only, equal to a fresh render; a
     depth-only render is another entry; at most ``max_views`` kept, least recent dropped."""

@@ -234,14 +234,18 @@ class IndoorSim(Simulator):
 
     def true_pose_of_view(self, rgb: np.ndarray) -> SE2 | None:
         """Ground truth for evaluation devices (the synthetic localiser): the true world pose
-        of the recent rendered view that ``rgb`` is (closest by mean absolute difference, so a
-        JPEG round trip still finds it; a smaller image is compared with each view scaled to
-        its size, area-averaged as the wire's codec scales); None if no recent view is close."""
+        of the recent rendered view that ``rgb`` is (closest by mean absolute difference; a
+        smaller image is compared with each view scaled to its size, area-averaged as the
+        wire's codec scales); None if no recent view is close. Close is judged on the two
+        images' 16 × 16 block means (within :data:`TRUTH_BLOCK_TOLERANCE`), which a lossy
+        codec keeps: its pixel errors average 8-18 grey levels in a textured view at JPEG 90
+        or WebP 75, the block means' 0.4-3.5."""
         if not self.recent_views:
             return None
-        q = np.asarray(rgb, dtype=np.int16)
-        if q.ndim != 3:
+        query = np.asarray(rgb)
+        if query.ndim != 3 or query.dtype != np.uint8:
             return None
+        q = query.astype(np.int16)
         size = (q.shape[1], q.shape[0])
         cands = [(_scaled(v, size), p) for v, p in self.recent_views]
         cands = [(v, p) for v, p in cands if v.shape == q.shape]
@@ -249,7 +253,13 @@ class IndoorSim(Simulator):
             return None
         diff = [float(np.abs(v.astype(np.int16) - q).mean()) for v, _ in cands]
         k = int(np.argmin(diff))
-        return cands[k][1] if diff[k] <= 8.0 else None
+        blocks = _scaled(cands[k][0], (16, 16)).astype(np.int16) - _scaled(query, (16, 16))
+        return cands[k][1] if float(np.abs(blocks).mean()) <= TRUTH_BLOCK_TOLERANCE else None
+
+
+#: Grey levels [0-255] by which a query's 16 × 16 block means may differ from the rendered
+#: view's for :meth:`IndoorSim.true_pose_of_view` to take it as that view.
+TRUTH_BLOCK_TOLERANCE = 8.0
 
 
 def _scaled(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
