@@ -601,9 +601,11 @@ def test_parse_pose_only_ever_raises_connav_error(text: str) -> None:
     [
         (["--pool", "0"], "--pool must be at least 1"),
         (["--pool", "2", "--similarity", "cosine"], "--pool applies to --similarity head"),
-        (["--pool", "8"], "pool must be an integer in [1, 7]"),
+        (["--pool", "8"], "--pool must be at most 7 cells: a 224 px close-up's"),
+        (["--pool", "5", "--gallery-size", "128"], "--pool must be at most 4 cells: a 128 px"),
     ],
 )
 def test_retrieval_bad_pool(scene_dir: Path, args: list[str], fragment: str) -> None:
-    """One error line naming the option (a 224 px close-up's feature map is 7 x 7 cells)."""
+    """One error line naming the option (a 224 px close-up's feature map is 7 x 7 cells, a
+    128 px one's 4 x 4), given before any close-up is rendered."""
     assert_error(run("retrieval", scene_dir, *args), fragment)

@@ -157,11 +157,12 @@ class CellHead(nn.Module):
         ``SCORE_BLOCK_CELLS`` columns, so its row is the same bit for bit whatever else is in
         the batch and however the columns are split at a block boundary (the served proxy
         relies on both). The target code times the ``(D, N)`` matrix is BLAS's untransposed
-        product, which streams the matrix and runs along the cells: on the AMD EPYC with AVX2
-        one target over a 1,000-view history's 49,000 cells took 0.5 ms so, against 1.3-1.4 ms
-        for the ``(N, D)`` matrix times the code (a dot product per cell), and eight targets
-        3.6-4.2 ms against 10 ms (one BLAS thread). A matrix product of all ``B`` at once is
-        faster still (2.7 ms for eight) but sums in an order that depends on ``B``."""
+        product, which streams the matrix and runs along the cells: on the AMD EPYC with AVX2,
+        one BLAS thread, a 1,000-view history's 49,000 cells, one target took 0.6-0.7 ms so
+        against 1.2 ms for the ``(N, D)`` matrix times the code (a dot product per cell), and
+        eight 3.8-4.2 ms against 5.2-5.6 ms in blocks of 1,024 (alternating runs). A matrix
+        product of all ``B`` at once is faster still (2.7 ms for eight random codes) but sums
+        in an order that depends on ``B``."""
         t = np.asarray(target_codes, dtype=np.float32)
         c = np.asarray(columns, dtype=np.float32)
         if t.ndim != 2 or c.ndim != 2:

@@ -129,10 +129,10 @@ class _ScoreSplit:
 
 class MapAnswers:
     """The object map of any target over one history, from what was computed once for all
-    targets: the view codes as one ``(views × cells, D)`` matrix and the views' stacked
+    targets: the view codes as one ``(D, views × cells)`` matrix and the views' stacked
     geometry (:class:`~connav.mapping.object_map.StackedViews`). A query is the target
-    code times the codes' ``(D, views × cells)`` matrix (the head's scores of every view
-    cell, ``CellHead.scores_columns``), a clip (the evidence), a
+    code times that matrix (the head's scores of every view cell,
+    ``CellHead.scores_columns``), a clip (the evidence), a
     gather-and-add over the cells that can reach even odds (``StackedViews.peaks``), and
     the top ``top_k`` cells."""
 
