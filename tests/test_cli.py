@@ -601,8 +601,8 @@ def test_parse_pose_only_ever_raises_connav_error(text: str) -> None:
     [
         (["--pool", "0"], "--pool must be at least 1"),
         (["--pool", "2", "--similarity", "cosine"], "--pool applies to --similarity head"),
-        (["--pool", "8"], "--pool must be at most 7 cells: a 224 px close-up's"),
-        (["--pool", "5", "--gallery-size", "128"], "--pool must be at most 4 cells: a 128 px"),
+        (["--pool", "8"], "pool must be an integer in [1, 7] cells (a 224 x 224 px image's"),
+        (["--pool", "5", "--gallery-size", "128"], "[1, 4] cells (a 128 x 128 px image's"),
     ],
 )
 def test_retrieval_bad_pool(scene_dir: Path, args: list[str], fragment: str) -> None:

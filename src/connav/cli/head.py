@@ -34,8 +34,6 @@ def retrieval(
     """Top-1/top-5 retrieval of each target image among close-ups taken 60–120° round."""
     import dataclasses
 
-    import numpy as np
-
     from connav.eval.retrieval import evaluate_retrieval
     from connav.perception.backbones import DEFAULT_BACKBONE, make_backbone
     from connav.perception.cellhead import CellMatcher, load_cell_head
@@ -52,14 +50,6 @@ def retrieval(
         cfg, scene, renderer, nav = _load_world(scene_dir)
         icfg = dataclasses.replace(cfg.target_image, width_px=size, height_px=size)
         backbone = make_backbone(DEFAULT_BACKBONE)
-        if pool != 1:  # refused before anything is rendered: one blank close-up's map
-            side = gallery_size or size
-            h, w = backbone.feature_map(np.zeros((side, side, 3), np.uint8)).shape[-2:]
-            if pool > min(h, w):
-                raise ConnavError(
-                    f"--pool must be at most {min(h, w)} cells: a {side} px close-up's "
-                    f"feature map is {h} x {w} cells, got {pool}"
-                )
         res = evaluate_retrieval(
             scene,
             backbone,

@@ -92,13 +92,22 @@ def pooled_view_codes(matcher: CellMatcher, images: np.ndarray, pool: int) -> np
 
     fm = torch.as_tensor(matcher.backbone.feature_map(images))
     h, w = int(fm.shape[-2]), int(fm.shape[-1])
-    if isinstance(pool, bool) or not isinstance(pool, int) or not 1 <= pool <= min(h, w):
-        raise ConnavError(f"pool must be an integer in [1, {min(h, w)}] cells, got {pool!r}")
+    _check_pool(pool, h, w, images.shape[-2], images.shape[-3])
     colours = None
     if matcher.head.config.colour_bins:
         hist = torch.as_tensor(cell_histograms(images, h, w)).permute(0, 3, 1, 2)
         colours = F.avg_pool2d(hist, pool, stride=1).permute(0, 2, 3, 1).numpy()
     return matcher.head.cell_codes(F.avg_pool2d(fm, pool, stride=1), colours)
+
+
+def _check_pool(pool: int, h: int, w: int, width_px: int, height_px: int) -> None:
+    """Refuse a ``pool`` that is not a whole number of cells within an ``h × w`` feature map
+    (that of a ``width_px × height_px`` image), naming the bound."""
+    if isinstance(pool, bool) or not isinstance(pool, int) or not 1 <= pool <= min(h, w):
+        raise ConnavError(
+            f"pool must be an integer in [1, {min(h, w)}] cells (a {width_px} x {height_px} px "
+            f"image's feature map is {h} x {w} cells), got {pool!r}"
+        )
 
 
 def evaluate_retrieval(
@@ -159,6 +168,11 @@ def evaluate_retrievals(
     gcfg = icfg
     if gallery_px is not None:
         gcfg = dataclasses.replace(icfg, width_px=gallery_px, height_px=gallery_px)
+    if pool != 1 and any(m is not None for m in matchers):
+        # Refused before anything is rendered: the feature map of one blank close-up.
+        blank = np.zeros((gcfg.height_px, gcfg.width_px, 3), np.uint8)
+        h, w = backbone.feature_map(blank).shape[-2:]
+        _check_pool(pool, int(h), int(w), gcfg.width_px, gcfg.height_px)
     views, images = target_images(targets, nav, renderer, seed, icfg)
     keep, round_images = [], []
     for i, (obj, view) in enumerate(zip(targets, views)):
