@@ -473,15 +473,37 @@ def test_logit_calibration_by_hand() -> None:
     assert om.logodds()[rc[0], rc[1]] == lo[rc[0], rc[1]]
 
 
+def test_max_fusion_takes_the_strongest_view_for_and_sums_the_views_against() -> None:
+    """Three views of the same wall cell from the same pose, scores 9, 7 and 2 at offset 4
+    (evidence +5, +3, −2): summed 6; fused by "max" 5 − 2 = 3. A seen-free cell in front of
+    the wall: −0.3 per view either way (−0.9)."""
+    rc = GRID.world_to_cell(np.array([[2.0, 0.0]]))[0]
+    front = GRID.world_to_cell(np.array([[1.0, 0.0]]))[0]
+    out = {}
+    for fusion in ("sum", "max"):
+        om = ObjectMap(GRID, CAM, ObjectMapConfig(fusion=fusion))  # bearing, logit, offset 4
+        for score in (9.0, 7.0, 2.0):
+            om.add_view(wall(2.0), ORIGIN, np.full((1, 4), score, dtype=np.float32))
+        out[fusion] = om.logodds()
+        assert out[fusion][front[0], front[1]] == pytest.approx(-0.9)
+    assert out["sum"][rc[0], rc[1]] == pytest.approx(6.0)
+    assert out["max"][rc[0], rc[1]] == pytest.approx(3.0)
+    with pytest.raises(ConnavError, match="fusion 'mean'"):
+        ObjectMap(GRID, CAM, ObjectMapConfig(fusion="mean"))
+
+
 @fast
 @given(
     st.integers(0, 10_000),
     st.sampled_from(["bearing", "paper"]),
     st.sampled_from(["logit", "zscore"]),
+    st.sampled_from(["sum", "max"]),
 )
-def test_stacked_views_equal_view_by_view(seed: int, estimator: str, calibration: str) -> None:
+def test_stacked_views_equal_view_by_view(
+    seed: int, estimator: str, calibration: str, fusion: str
+) -> None:
     rng = np.random.default_rng(seed)
-    cfg = ObjectMapConfig(estimator=estimator, calibration=calibration)
+    cfg = ObjectMapConfig(estimator=estimator, calibration=calibration, fusion=fusion)
     om = ObjectMap(GRID, CAM, cfg)
     geoms, sims = [], []
     for _ in range(6):
@@ -540,15 +562,20 @@ def test_block_medians_are_each_blocks_median_of_its_finite_ranges(
 
 
 @fast
-@given(st.integers(0, 10_000), st.sampled_from(["bearing", "paper"]), st.floats(-2.0, 6.0))
+@given(
+    st.integers(0, 10_000),
+    st.sampled_from(["bearing", "paper"]),
+    st.floats(-2.0, 6.0),
+    st.sampled_from(["sum", "max"]),
+)
 def test_peaks_are_the_cells_that_can_reach_even_odds(
-    seed: int, estimator: str, shift: float
+    seed: int, estimator: str, shift: float, fusion: str
 ) -> None:
     """``peaks`` holds every covered cell of log-odds >= 0 with the dense map's value there,
     and every covered cell it leaves out is below 0 (``shift`` moves the similarities across
     the evidence threshold, from no positive column to many)."""
     rng = np.random.default_rng(seed)
-    cfg = ObjectMapConfig(estimator=estimator)
+    cfg = ObjectMapConfig(estimator=estimator, fusion=fusion)
     om = ObjectMap(GRID, CAM, cfg)
     geoms, sims = [], []
     for _ in range(6):

@@ -44,6 +44,7 @@ from connav.world.render import pinhole_directions
 
 ESTIMATORS = ("paper", "bearing")
 CALIBRATIONS = ("zscore", "logit")
+FUSIONS = ("sum", "max")
 
 
 @dataclass(frozen=True)
@@ -63,18 +64,36 @@ class ObjectMapConfig:
     cap: float = 8.0  # evidence for a cell is clipped at +cap …
     negative_cap: float = 4.0  # … and against it at −negative_cap
     free_evidence: float = 0.3
+    # How views' evidence for one cell combines. "sum" (default): the occupancy-grid log-odds
+    # update, every view an independent observation. "max": evidence *for* a cell is the
+    # strongest view's alone, evidence against it still sums. One drive's views follow each
+    # other 0.25 m apart and see a look-alike again and again: summed, five glimpses of it
+    # outweigh the one clear view of the target.
+    fusion: str = "sum"
 
 
 #: The teacher's map, which a proxy serves: one drive's 224 px views, each cell seen by a few.
 #: A view's cell counts as evidence from a head score of 6 (the student's own 128 px map, with
-#: many views per cell, from 4): chosen on the validation houses, ``docs/object_map.md``.
-TEACHER_MAP_CONFIG = ObjectMapConfig(logit_offset=6.0)
+#: many views per cell, from 4), and a cell's evidence for the target is its strongest view's
+#: (``fusion="max"``): both chosen on the validation houses, ``docs/object_map.md``.
+TEACHER_MAP_CONFIG = ObjectMapConfig(logit_offset=6.0, fusion="max")
 #: The teacher's map for each shipped cell head (``SHIPPED_HEADS``): the first head's was 4.
 TEACHER_MAP_CONFIGS = {"colour": TEACHER_MAP_CONFIG, "features": ObjectMapConfig()}
 
 #: The map settings for cosine similarities (the paper's, and the untrained ``learned`` and
 #: ``oracle`` ablations): per-query z-scores.
 COSINE_MAP_CONFIG = ObjectMapConfig(calibration="zscore", cap=4.0, negative_cap=4.0)
+
+
+def _check_config(cfg: ObjectMapConfig) -> None:
+    """A ``ConnavError`` naming the setting of ``cfg`` that is not one of the known ones."""
+    for name, value, known in (
+        ("estimator", cfg.estimator, ESTIMATORS),
+        ("calibration", cfg.calibration, CALIBRATIONS),
+        ("fusion", cfg.fusion, FUSIONS),
+    ):
+        if value not in known:
+            raise ConnavError(f"unknown object-map {name} {value!r} (known: {', '.join(known)})")
 
 
 def _spread(sims: np.ndarray) -> tuple[float, float]:
@@ -146,16 +165,7 @@ class ObjectMap:
         self.grid = grid
         self.camera = camera
         self.config = config or ObjectMapConfig()
-        if self.config.estimator not in ESTIMATORS:
-            raise ConnavError(
-                f"unknown object-map estimator {self.config.estimator!r} "
-                f"(known: {', '.join(ESTIMATORS)})"
-            )
-        if self.config.calibration not in CALIBRATIONS:
-            raise ConnavError(
-                f"unknown object-map calibration {self.config.calibration!r} "
-                f"(known: {', '.join(CALIBRATIONS)})"
-            )
+        _check_config(self.config)
         self._records: list[_Record] = []
         self._cache: np.ndarray | None = None
         self._prob_of: np.ndarray | None = None  # the log-odds ``_prob`` was computed from
@@ -290,7 +300,7 @@ class ObjectMap:
                 ev.append(
                     np.where(r.sim_index >= 0, g[np.maximum(r.sim_index, 0)], -cfg.free_evidence)
                 )
-            out = np.bincount(cells, weights=np.concatenate(ev), minlength=size)
+            out = _fuse(cells, np.concatenate(ev), size, cfg.fusion)
         self._cache = out.reshape(self.grid.shape).astype(np.float32)
         return self._cache
 
@@ -333,6 +343,18 @@ class ObjectMap:
         return (int(r), int(c))
 
 
+def _fuse(cells: np.ndarray, weights: np.ndarray, size: int, fusion: str) -> np.ndarray:
+    """``(size,)`` float64 log-odds of evidence ``weights`` on ``cells`` (repeats allowed):
+    summed, or (``"max"``) evidence against summed and for the strongest one alone."""
+    if fusion == "sum":
+        return np.bincount(cells, weights=weights, minlength=size)
+    out = np.bincount(cells, weights=np.minimum(weights, 0.0), minlength=size)
+    up = weights > 0
+    strongest = np.zeros(size)
+    np.maximum.at(strongest, cells[up], weights[up])
+    return out + strongest
+
+
 def _argmax_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``np.argmax(s, axis=1)`` and the maxima of finite ``(N, h, w)`` values (the first of
     equal maxima), in either memory layout: the maxima by ``h - 1`` element-wise passes over
@@ -360,8 +382,10 @@ class StackedViews:
     each (view, feature column), the column's evidence on the cells near the range of its best
     feature cell. Entries are grouped by (view, column) and sorted by distance, so those cells
     are one contiguous run for each of the column's ``h`` feature cells: its start and length
-    are stored, and a query gathers one run per column and adds it up (``np.bincount``). For
-    ``paper`` the map is a sparse (cells × views) matrix times the views' evidence.
+    are stored, and a query gathers one run per column and adds it up (``np.bincount``; with
+    ``fusion="max"`` the evidence for a cell is the largest of its entries, the evidence
+    against it their sum). For ``paper`` the map is a sparse (cells × views) matrix times the
+    views' evidence.
     """
 
     def __init__(
@@ -369,6 +393,7 @@ class StackedViews:
     ) -> None:
         if not geometries:
             raise ConnavError("no views to stack")
+        _check_config(config)
         self.grid = grid
         self.config = config
         size = grid.rows * grid.cols
@@ -446,7 +471,12 @@ class StackedViews:
         if s.ndim != 3 or s.shape[0] != len(self) or s.shape[1:] != self.block_range.shape[1:]:
             raise ValueError(f"similarities {s.shape} do not match the stacked views")
         if self.config.estimator == "paper":
-            lo = self._paper @ self._g(s.reshape(len(s), -1).max(axis=1))
+            g = self._g(s.reshape(len(s), -1).max(axis=1))
+            if self.config.fusion == "sum":
+                lo = self._paper @ g
+            else:
+                lo = self._paper @ np.minimum(g, 0.0)
+                lo += self._paper.multiply(np.maximum(g, 0.0)[None, :]).max(axis=1).toarray()[:, 0]
             return lo.reshape(self.grid.shape).astype(np.float32), self._covered.reshape(
                 self.grid.shape
             )
@@ -455,8 +485,14 @@ class StackedViews:
         length = self._run_len.ravel()[run]
         index = _concat_runs(self._run_start.ravel()[run], length)
         cells = self._cells[index]
-        weights = np.repeat(g, length) + self._free_back(self._seen_free[index])
-        lo = self._free_lo + np.bincount(cells, weights=weights, minlength=len(self._free_lo))
+        size = len(self._free_lo)
+        back = self._free_back(self._seen_free[index])
+        if self.config.fusion == "sum":
+            weights = np.repeat(g, length) + back
+            lo = self._free_lo + np.bincount(cells, weights=weights, minlength=size)
+        else:
+            lo = self._free_lo + np.bincount(cells, weights=back, minlength=size)
+            lo += _fuse(cells, np.repeat(g, length).astype(np.float64), size, "max")
         covered = self._covered.copy()
         covered[cells] = True
         return lo.reshape(self.grid.shape).astype(np.float32), covered.reshape(self.grid.shape)
@@ -490,10 +526,19 @@ class StackedViews:
         # g + free_evidence where the entry was seen free, in float64 as _free_back adds it;
         # times 0 where its column's best row does not take the cell (a sum of +-0 is 0).
         terms = g.astype(np.float64)[col]
-        np.add(terms, self.config.free_evidence, out=terms, where=seen_free[entry])
-        terms *= taken
         owner = np.repeat(np.arange(len(cand)), count)
-        lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
+        if self.config.fusion == "sum":
+            np.add(terms, self.config.free_evidence, out=terms, where=seen_free[entry])
+            terms *= taken
+            lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
+            return cand, lo.astype(np.float32)
+        terms *= taken
+        back = np.where(seen_free[entry], self.config.free_evidence, 0.0) * taken
+        lo = self._free_lo[cand] + np.bincount(
+            owner, weights=np.minimum(terms, 0.0) + back, minlength=len(cand)
+        )
+        if len(cand):  # every candidate has an entry: reduceat's runs are not empty
+            lo += np.maximum.reduceat(np.maximum(terms, 0.0), np.cumsum(count) - count)
         return cand, lo.astype(np.float32)
 
     def _column_evidence(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
