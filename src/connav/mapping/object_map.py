@@ -532,13 +532,14 @@ class StackedViews:
             terms *= taken
             lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
             return cand, lo.astype(np.float32)
+        up = np.maximum(terms, 0.0)  # the evidence for: the strongest entry of a cell counts
+        terms -= up  # the evidence against, summed with the seen-free terms
+        np.add(terms, self.config.free_evidence, out=terms, where=seen_free[entry])
         terms *= taken
-        back = np.where(seen_free[entry], self.config.free_evidence, 0.0) * taken
-        lo = self._free_lo[cand] + np.bincount(
-            owner, weights=np.minimum(terms, 0.0) + back, minlength=len(cand)
-        )
+        up *= taken
+        lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
         if len(cand):  # every candidate has an entry: reduceat's runs are not empty
-            lo += np.maximum.reduceat(np.maximum(terms, 0.0), np.cumsum(count) - count)
+            lo += np.maximum.reduceat(up, np.cumsum(count) - count)
         return cand, lo.astype(np.float32)
 
     def _column_evidence(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
