@@ -163,6 +163,7 @@ BROKEN = [
     ({"agent": {"max_steps": 0}}, ["'agent.max_steps'", ">= 1"]),
     ({"agent": {"max_stepz": 3}}, ["'agent.max_stepz'", "unknown config field"]),
     ({"agent": {"method": "frontier"}}, ["'agent.method'"]),
+    ({"agent": {"object_map": {"fusion": "mean"}}}, ["object-map fusion 'mean'", "sum, max"]),
     ({"colour": "red"}, ["'colour'", "unknown config field"]),
     ({"teacher_camera_px": 8}, ["'teacher_camera_px'"]),
     ({"hypotheses": 0}, ["'hypotheses'"]),

@@ -71,6 +71,20 @@ class ObjectMapConfig:
     # outweigh the one clear view of the target.
     fusion: str = "sum"
 
+    def __post_init__(self) -> None:
+        _check_config(self)  # a config file's bad name is refused when it is read
+
+
+def _check_config(cfg: ObjectMapConfig) -> None:
+    """A ``ConnavError`` naming the setting of ``cfg`` that is not one of the known ones."""
+    for name, value, known in (
+        ("estimator", cfg.estimator, ESTIMATORS),
+        ("calibration", cfg.calibration, CALIBRATIONS),
+        ("fusion", cfg.fusion, FUSIONS),
+    ):
+        if value not in known:
+            raise ConnavError(f"unknown object-map {name} {value!r} (known: {', '.join(known)})")
+
 
 #: The teacher's map, which a proxy serves: one drive's 224 px views, each cell seen by a few.
 #: A view's cell counts as evidence from a head score of 6 (the student's own 128 px map, with
@@ -83,17 +97,6 @@ TEACHER_MAP_CONFIGS = {"colour": TEACHER_MAP_CONFIG, "features": ObjectMapConfig
 #: The map settings for cosine similarities (the paper's, and the untrained ``learned`` and
 #: ``oracle`` ablations): per-query z-scores.
 COSINE_MAP_CONFIG = ObjectMapConfig(calibration="zscore", cap=4.0, negative_cap=4.0)
-
-
-def _check_config(cfg: ObjectMapConfig) -> None:
-    """A ``ConnavError`` naming the setting of ``cfg`` that is not one of the known ones."""
-    for name, value, known in (
-        ("estimator", cfg.estimator, ESTIMATORS),
-        ("calibration", cfg.calibration, CALIBRATIONS),
-        ("fusion", cfg.fusion, FUSIONS),
-    ):
-        if value not in known:
-            raise ConnavError(f"unknown object-map {name} {value!r} (known: {', '.join(known)})")
 
 
 def _spread(sims: np.ndarray) -> tuple[float, float]:
@@ -165,7 +168,6 @@ class ObjectMap:
         self.grid = grid
         self.camera = camera
         self.config = config or ObjectMapConfig()
-        _check_config(self.config)
         self._records: list[_Record] = []
         self._cache: np.ndarray | None = None
         self._prob_of: np.ndarray | None = None  # the log-odds ``_prob`` was computed from
@@ -393,7 +395,6 @@ class StackedViews:
     ) -> None:
         if not geometries:
             raise ConnavError("no views to stack")
-        _check_config(config)
         self.grid = grid
         self.config = config
         size = grid.rows * grid.cols
