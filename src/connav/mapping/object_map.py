@@ -527,19 +527,16 @@ class StackedViews:
         # g + free_evidence where the entry was seen free, in float64 as _free_back adds it;
         # times 0 where its column's best row does not take the cell (a sum of +-0 is 0).
         terms = g.astype(np.float64)[col]
-        owner = np.repeat(np.arange(len(cand)), count)
-        if self.config.fusion == "sum":
-            np.add(terms, self.config.free_evidence, out=terms, where=seen_free[entry])
-            terms *= taken
-            lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
-            return cand, lo.astype(np.float32)
-        up = np.maximum(terms, 0.0)  # the evidence for: the strongest entry of a cell counts
-        terms -= up  # the evidence against, summed with the seen-free terms
+        up = None
+        if self.config.fusion == "max":
+            up = np.maximum(terms, 0.0)  # the evidence for: a cell's strongest entry counts
+            terms -= up  # the rest is evidence against, summed with the seen-free terms
+            up *= taken
         np.add(terms, self.config.free_evidence, out=terms, where=seen_free[entry])
         terms *= taken
-        up *= taken
+        owner = np.repeat(np.arange(len(cand)), count)
         lo = self._free_lo[cand] + np.bincount(owner, weights=terms, minlength=len(cand))
-        if len(cand):  # every candidate has an entry: reduceat's runs are not empty
+        if up is not None and len(cand):  # every candidate has an entry: no empty run
             lo += np.maximum.reduceat(up, np.cumsum(count) - count)
         return cand, lo.astype(np.float32)
 
