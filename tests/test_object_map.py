@@ -492,18 +492,63 @@ def test_max_fusion_takes_the_strongest_view_for_and_sums_the_views_against() ->
         ObjectMap(GRID, CAM, ObjectMapConfig(fusion="mean"))
 
 
+def test_a_map_that_claims_nothing_is_read_again_at_the_fallback_offset() -> None:
+    """Offset 6, fallback 4, the strongest view's evidence. One view of the wall ahead scoring
+    5: at 6 its cell gets 5 − 6 = −1 and no cell is above even odds, so the map is read at 4:
+    +1 there, the seen-free cells −0.3 either way. A second view elsewhere scoring 7 (+1 at
+    6) claims the target, so the first view's cell keeps −1."""
+    cfg = ObjectMapConfig(logit_offset=6.0, fusion="max", fallback_offset=4.0)
+    rc = GRID.world_to_cell(np.array([[2.0, 0.0]]))[0]
+    front = GRID.world_to_cell(np.array([[1.0, 0.0]]))[0]
+    behind = GRID.world_to_cell(np.array([[-2.0, 0.0]]))[0]
+    without = ObjectMap(GRID, CAM, dataclasses.replace(cfg, fallback_offset=None))
+    om = ObjectMap(GRID, CAM, cfg)
+    for m in (without, om):
+        m.add_view(wall(2.0), ORIGIN, np.full((1, 4), 5.0, dtype=np.float32))
+    assert without.logodds()[rc[0], rc[1]] == pytest.approx(-1.0)
+    assert without.logodds().max() == 0.0  # no claim: only uncovered cells reach 0
+    assert om.logodds()[rc[0], rc[1]] == pytest.approx(1.0)
+    assert om.logodds()[front[0], front[1]] == pytest.approx(-0.3)
+    om.add_view(wall(2.0), SE2(0.0, 0.0, math.pi), np.full((1, 4), 7.0, dtype=np.float32))
+    assert om.logodds()[rc[0], rc[1]] == pytest.approx(-1.0)
+    assert om.logodds()[behind[0], behind[1]] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"fallback_offset": 4.0, "calibration": "zscore"}, "needs calibration 'logit'"),
+        ({"fallback_offset": 4.0}, "fallback_offset 4.0 must be a number below logit_offset 4.0"),
+        ({"fallback_offset": 7.0, "logit_offset": 6.0}, "below logit_offset 6.0"),
+        ({"fallback_offset": float("nan")}, "fallback_offset nan"),
+        ({"range_quantile": 1.5}, "range_quantile 1.5 must be in \\[0, 1\\]"),
+        ({"range_quantile": float("nan")}, "range_quantile nan"),
+    ],
+)
+def test_a_bad_fallback_offset_is_refused_when_the_config_is_made(
+    kw: dict[str, object], match: str
+) -> None:
+    with pytest.raises(ConnavError, match=match):
+        ObjectMapConfig(**kw)  # type: ignore[arg-type]
+
+
 @fast
 @given(
     st.integers(0, 10_000),
     st.sampled_from(["bearing", "paper"]),
     st.sampled_from(["logit", "zscore"]),
     st.sampled_from(["sum", "max"]),
+    st.sampled_from([None, 1.0]),
 )
 def test_stacked_views_equal_view_by_view(
-    seed: int, estimator: str, calibration: str, fusion: str
+    seed: int, estimator: str, calibration: str, fusion: str, fallback: float | None
 ) -> None:
     rng = np.random.default_rng(seed)
-    cfg = ObjectMapConfig(estimator=estimator, calibration=calibration, fusion=fusion)
+    if calibration == "zscore":
+        fallback = None  # the fallback reads head scores (log-odds) only
+    cfg = ObjectMapConfig(
+        estimator=estimator, calibration=calibration, fusion=fusion, fallback_offset=fallback
+    )
     om = ObjectMap(GRID, CAM, cfg)
     geoms, sims = [], []
     for _ in range(6):
@@ -531,23 +576,38 @@ def test_probability_is_kept_until_the_next_view_and_read_only() -> None:
     assert q is not p and not np.array_equal(q, p)
 
 
+def test_block_range_quantile_by_hand() -> None:
+    """One block of eight pixels, an object at 1 m over three of them and the wall behind at
+    3 m over four, one pixel without a surface: the median of the seven finite ranges is the
+    wall's 3 m; the 35th percentile lies 0.35 · 6 = 2.1 places up them, between the third
+    (1 m) and the fourth (3 m): 1 + 0.1 · 2 = 1.2 m, at the object."""
+    from connav.mapping.object_map import _block_ranges
+
+    block = np.array([[1.0, 3.0, 1.0, 3.0], [3.0, np.inf, 1.0, 3.0]], dtype=np.float32)
+    assert _block_ranges(block, 1, 1)[0, 0] == 3.0
+    assert _block_ranges(block, 1, 1, 0.35)[0, 0] == pytest.approx(1.2, abs=1e-6)
+    assert _block_ranges(block, 1, 1, 0.0)[0, 0] == 1.0
+    assert _block_ranges(np.full((2, 4), np.inf), 1, 1, 0.35)[0, 0] == np.inf
+
+
 @fast
 @given(
     st.integers(0, 10_000),
     st.sampled_from([(1, 1), (2, 4), (4, 4), (3, 5), (7, 7)]),
     st.floats(0.0, 1.0),
+    st.sampled_from([0.5, 0.0, 0.35, 1.0]),
 )
-def test_block_medians_are_each_blocks_median_of_its_finite_ranges(
-    seed: int, shape: tuple[int, int], inf_share: float
+def test_block_ranges_are_each_blocks_quantile_of_its_finite_ranges(
+    seed: int, shape: tuple[int, int], inf_share: float, quantile: float
 ) -> None:
-    from connav.mapping.object_map import _block_medians
+    """Against ``np.median`` (0.5, bit for bit) and ``np.quantile`` (others, to rounding)."""
+    from connav.mapping.object_map import _block_ranges
 
     rng = np.random.default_rng(seed)
     h, w = shape
     image = rng.uniform(0.2, 5.0, size=(28, 35)).round(1)  # ties, as real ranges have
     image[rng.random(image.shape) < inf_share] = np.inf
     rows = np.linspace(0, 28, h + 1).round().astype(int)
-    cols = np.linspace(0, 35, w + 1).round().astype(int)
     for hh, ww in ((28, 35), (28, 28)):  # blocks unequal, and equal where 28 divides
         img = image[:hh, :ww]
         cols = np.linspace(0, ww, w + 1).round().astype(int)
@@ -557,8 +617,14 @@ def test_block_medians_are_each_blocks_median_of_its_finite_ranges(
                 block = img[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
                 finite = block[np.isfinite(block)]
                 if len(finite):
-                    expect[i, j] = np.median(finite)
-        assert np.array_equal(_block_medians(img, h, w), expect)
+                    expect[i, j] = (
+                        np.median(finite) if quantile == 0.5 else np.quantile(finite, quantile)
+                    )
+        got = _block_ranges(img, h, w, quantile)
+        if quantile == 0.5:
+            assert np.array_equal(got, expect)
+        else:
+            np.testing.assert_allclose(got, expect, rtol=1e-12)
 
 
 @fast
@@ -567,15 +633,17 @@ def test_block_medians_are_each_blocks_median_of_its_finite_ranges(
     st.sampled_from(["bearing", "paper"]),
     st.floats(-2.0, 6.0),
     st.sampled_from(["sum", "max"]),
+    st.sampled_from([None, 1.0]),
 )
 def test_peaks_are_the_cells_that_can_reach_even_odds(
-    seed: int, estimator: str, shift: float, fusion: str
+    seed: int, estimator: str, shift: float, fusion: str, fallback: float | None
 ) -> None:
     """``peaks`` holds every covered cell of log-odds >= 0 with the dense map's value there,
     and every covered cell it leaves out is below 0 (``shift`` moves the similarities across
-    the evidence threshold, from no positive column to many)."""
+    the evidence threshold, from no positive column to many; with a fallback offset, both
+    read a map without a claim again at it)."""
     rng = np.random.default_rng(seed)
-    cfg = ObjectMapConfig(estimator=estimator, fusion=fusion)
+    cfg = ObjectMapConfig(estimator=estimator, fusion=fusion, fallback_offset=fallback)
     om = ObjectMap(GRID, CAM, cfg)
     geoms, sims = [], []
     for _ in range(6):

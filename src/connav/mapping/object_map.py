@@ -27,7 +27,7 @@ uses every view seen so far; records are sparse (cell index, similarity index).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,15 @@ class ObjectMapConfig:
     # other 0.25 m apart and see a look-alike again and again: summed, five glimpses of it
     # outweigh the one clear view of the target.
     fusion: str = "sum"
+    # A map that claims nothing (no cell above even odds) at ``logit_offset`` is read again at
+    # this lower offset (``calibration="logit"`` only; None: never). One drive may see its
+    # target once, from afar: its best score then falls short of the offset, the map says
+    # nothing, and the student searches as if it had no teacher.
+    fallback_offset: float | None = None
+    # Where in a feature cell's block of depth ranges its evidence goes ("bearing"): this
+    # quantile of the block's surface ranges (0.5, the median, by default). An object stands
+    # in front of the wall its block also shows; a lower quantile leans to the near surface.
+    range_quantile: float = 0.5
 
     def __post_init__(self) -> None:
         _check_config(self)  # a config file's bad name is refused when it is read
@@ -84,13 +93,40 @@ def _check_config(cfg: ObjectMapConfig) -> None:
     ):
         if value not in known:
             raise ConnavError(f"unknown object-map {name} {value!r} (known: {', '.join(known)})")
+    q = cfg.range_quantile
+    if not (isinstance(q, (int, float)) and 0.0 <= q <= 1.0):
+        raise ConnavError(f"object-map range_quantile {q!r} must be in [0, 1]")
+    fb = cfg.fallback_offset
+    if fb is not None:
+        if cfg.calibration != "logit":
+            raise ConnavError("an object-map fallback_offset needs calibration 'logit'")
+        if not (math.isfinite(fb) and fb < cfg.logit_offset):
+            raise ConnavError(
+                f"object-map fallback_offset {fb!r} must be a number below logit_offset "
+                f"{cfg.logit_offset!r}"
+            )
+
+
+def _fallback(cfg: ObjectMapConfig) -> ObjectMapConfig | None:
+    """The config a map that claims nothing under ``cfg`` is read again with (None: none)."""
+    if cfg.fallback_offset is None:
+        return None
+    return replace(cfg, logit_offset=cfg.fallback_offset, fallback_offset=None)
+
+
+def _claims(logodds: np.ndarray) -> bool:
+    """Whether a map's log-odds claim the target somewhere (a cell above even odds)."""
+    return bool(len(logodds)) and bool(np.max(logodds) > 0)
 
 
 #: The teacher's map, which a proxy serves: one drive's 224 px views, each cell seen by a few.
 #: A view's cell counts as evidence from a head score of 6 (the student's own 128 px map, with
-#: many views per cell, from 4), and a cell's evidence for the target is its strongest view's
-#: (``fusion="max"``): both chosen on the validation houses, ``docs/object_map.md``.
-TEACHER_MAP_CONFIG = ObjectMapConfig(logit_offset=6.0, fusion="max")
+#: many views per cell, from 4), read again from 4 when nothing reaches 6; a cell's evidence
+#: for the target is its strongest view's (``fusion="max"``), placed at the 35th percentile of
+#: its block's surface ranges: all chosen on the validation houses, ``docs/object_map.md``.
+TEACHER_MAP_CONFIG = ObjectMapConfig(
+    logit_offset=6.0, fusion="max", fallback_offset=4.0, range_quantile=0.35
+)
 #: The teacher's map for each shipped cell head (``SHIPPED_HEADS``): the first head's was 4.
 TEACHER_MAP_CONFIGS = {"colour": TEACHER_MAP_CONFIG, "features": ObjectMapConfig()}
 
@@ -116,27 +152,39 @@ def evidence(sims: np.ndarray, cfg: ObjectMapConfig, mu: float, sd: float) -> np
     return np.clip(cfg.gain * z, -cfg.negative_cap, cfg.cap)
 
 
-def _block_medians(horizontal: np.ndarray, h: int, w: int) -> np.ndarray:
-    """``(h, w)`` median of the finite ranges [m] inside each feature cell's block of the
-    ``(H, W)`` image (``inf`` where a block has none): where a feature cell's evidence goes."""
+def _block_ranges(horizontal: np.ndarray, h: int, w: int, quantile: float = 0.5) -> np.ndarray:
+    """``(h, w)`` quantile (0.5: the median) of the finite ranges [m] inside each feature
+    cell's block of the ``(H, W)`` image (``inf`` where a block has none), interpolated
+    between order statistics as ``np.quantile`` does: where a feature cell's evidence goes."""
     rows = np.linspace(0, horizontal.shape[0], h + 1).round().astype(int)
     cols = np.linspace(0, horizontal.shape[1], w + 1).round().astype(int)
-    out = np.full((h, w), np.inf)
     if horizontal.shape[0] % h == 0 and horizontal.shape[1] % w == 0:
-        # Equal blocks: sort each once (inf last) and take the middle of its finite values.
+        # Equal blocks: sort each once (inf last) and read it among its finite values.
         blocks = horizontal.reshape(h, rows[1], w, cols[1]).transpose(0, 2, 1, 3).reshape(h, w, -1)
-        ranked = np.sort(blocks, axis=2)
-        n = np.isfinite(ranked).sum(axis=2)
-        lo = np.take_along_axis(ranked, np.maximum(n - 1, 0)[..., None] // 2, axis=2)[..., 0]
-        hi = np.take_along_axis(ranked, (n // 2)[..., None], axis=2)[..., 0]
-        return np.where(n > 0, (lo + hi) / 2, out)
+        return _sorted_quantile(np.sort(blocks, axis=2), quantile)
+    ranked = np.full(
+        (h, w, int(np.diff(rows).max() * np.diff(cols).max())), np.inf, horizontal.dtype
+    )
     for i in range(h):
         for j in range(w):
-            block = horizontal[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
-            finite = block[np.isfinite(block)]
-            if len(finite):
-                out[i, j] = np.median(finite)
-    return out
+            block = horizontal[rows[i] : rows[i + 1], cols[j] : cols[j + 1]].ravel()
+            ranked[i, j, : block.size] = np.sort(block)
+    return _sorted_quantile(ranked, quantile)
+
+
+def _sorted_quantile(ranked: np.ndarray, quantile: float) -> np.ndarray:
+    """The ``quantile`` of the finite values of each row of ``ranked`` (sorted along its last
+    axis, ``inf`` last; ``inf`` for a row without one), as float64. At 0.5 this is the median
+    bit for bit: both weights are exact halves."""
+    n = np.isfinite(ranked).sum(axis=-1)
+    pos = quantile * np.maximum(n - 1, 0)
+    below = np.floor(pos).astype(np.int64)
+    lo = np.take_along_axis(ranked, below[..., None], axis=-1)[..., 0]
+    hi = np.take_along_axis(ranked, np.minimum(below + 1, np.maximum(n - 1, 0))[..., None], axis=-1)
+    frac = (pos - below).astype(ranked.dtype)  # in the ranges' own precision, as before
+    with np.errstate(invalid="ignore"):  # inf * 0 where a row has no finite value
+        value = lo * (1 - frac) + hi[..., 0] * frac
+    return np.where(n > 0, value, np.full(n.shape, np.inf))
 
 
 @dataclass(frozen=True)
@@ -230,7 +278,7 @@ class ObjectMap:
         col = np.floor(0.5 * w_px - focal * np.tan(bearing)).astype(np.int64).clip(0, w_px - 1)
         surf = np.minimum(rng_col[col], cfg.radius_m)
         h, w = feature_shape
-        block_range = _block_medians(horizontal, h, w)
+        block_range = _block_ranges(horizontal, h, w, cfg.range_quantile)
         linear = (cells[:, 0] * self.grid.cols + cells[:, 1]).astype(np.int64)
         return ViewGeometry(linear, dist, (col * w) // w_px, surf, block_range)
 
@@ -290,21 +338,25 @@ class ObjectMap:
         """``grid.shape`` float32 summed log-odds (0 where no view covered a cell)."""
         if self._cache is not None:
             return self._cache
-        cfg = self.config
-        size = self.grid.rows * self.grid.cols
-        out: np.ndarray = np.zeros(size, dtype=np.float64)
-        if self._records:
-            mu, sd = _spread(np.concatenate([r.sims for r in self._records]))
-            cells = np.concatenate([r.cells for r in self._records])
-            ev = []
-            for r in self._records:
-                g = evidence(r.sims, cfg, mu, sd)
-                ev.append(
-                    np.where(r.sim_index >= 0, g[np.maximum(r.sim_index, 0)], -cfg.free_evidence)
-                )
-            out = _fuse(cells, np.concatenate(ev), size, cfg.fusion)
+        out = self._fused(self.config)
+        again = _fallback(self.config)
+        if again is not None and not _claims(out):
+            out = self._fused(again)
         self._cache = out.reshape(self.grid.shape).astype(np.float32)
         return self._cache
+
+    def _fused(self, cfg: ObjectMapConfig) -> np.ndarray:
+        """``(cells,)`` float64 log-odds of every view's evidence under ``cfg``."""
+        size = self.grid.rows * self.grid.cols
+        if not self._records:
+            return np.zeros(size, dtype=np.float64)
+        mu, sd = _spread(np.concatenate([r.sims for r in self._records]))
+        cells = np.concatenate([r.cells for r in self._records])
+        ev = []
+        for r in self._records:
+            g = evidence(r.sims, cfg, mu, sd)
+            ev.append(np.where(r.sim_index >= 0, g[np.maximum(r.sim_index, 0)], -cfg.free_evidence))
+        return _fuse(cells, np.concatenate(ev), size, cfg.fusion)
 
     def probability(self) -> np.ndarray:
         """The primary channel: ``sigmoid(logodds)`` in [0, 1]; 0.5 where nothing is known
@@ -461,19 +513,31 @@ class StackedViews:
         """What a seen-free entry gives back when a column's evidence replaces its −free."""
         return np.where(seen_free, self.config.free_evidence, 0.0)
 
-    def _g(self, sims: np.ndarray) -> np.ndarray:
-        if self.config.calibration == "logit":  # no z-score: the spread is not needed
-            return evidence(sims, self.config, 0.0, 1.0)
-        return evidence(sims, self.config, *_spread(sims))
+    def _g(self, sims: np.ndarray, cfg: ObjectMapConfig) -> np.ndarray:
+        if cfg.calibration == "logit":  # no z-score: the spread is not needed
+            return evidence(sims, cfg, 0.0, 1.0)
+        return evidence(sims, cfg, *_spread(sims))
 
-    def logodds(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(logodds, covered)`` on the grid for ``(N, h, w)`` similarities."""
+    def _checked(self, sims: np.ndarray) -> np.ndarray:
         s = np.asarray(sims, dtype=np.float32)
         if s.ndim != 3 or s.shape[0] != len(self) or s.shape[1:] != self.block_range.shape[1:]:
             raise ValueError(f"similarities {s.shape} do not match the stacked views")
-        if self.config.estimator == "paper":
-            g = self._g(s.reshape(len(s), -1).max(axis=1))
-            if self.config.fusion == "sum":
+        return s
+
+    def logodds(self, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(logodds, covered)`` on the grid for ``(N, h, w)`` similarities (a map that
+        claims nothing read again at the config's ``fallback_offset``, as ObjectMap does)."""
+        s = self._checked(sims)
+        lo, covered = self._logodds(s, self.config)
+        again = _fallback(self.config)
+        if again is not None and not _claims(lo.ravel()):
+            lo, covered = self._logodds(s, again)
+        return lo, covered
+
+    def _logodds(self, s: np.ndarray, cfg: ObjectMapConfig) -> tuple[np.ndarray, np.ndarray]:
+        if cfg.estimator == "paper":
+            g = self._g(s.reshape(len(s), -1).max(axis=1), cfg)
+            if cfg.fusion == "sum":
                 lo = self._paper @ g
             else:
                 lo = self._paper @ np.minimum(g, 0.0)
@@ -481,14 +545,14 @@ class StackedViews:
             return lo.reshape(self.grid.shape).astype(np.float32), self._covered.reshape(
                 self.grid.shape
             )
-        best_row, g = self._column_evidence(s)
+        best_row, g = self._column_evidence(s, cfg)
         run = np.arange(len(g)) * s.shape[1] + best_row
         length = self._run_len.ravel()[run]
         index = _concat_runs(self._run_start.ravel()[run], length)
         cells = self._cells[index]
         size = len(self._free_lo)
         back = self._free_back(self._seen_free[index])
-        if self.config.fusion == "sum":
+        if cfg.fusion == "sum":
             weights = np.repeat(g, length) + back
             lo = self._free_lo + np.bincount(cells, weights=weights, minlength=size)
         else:
@@ -503,15 +567,23 @@ class StackedViews:
         linear indices, sorted) and their log-odds, the same as :meth:`logodds` gives there to
         float rounding; every other cell's log-odds is below 0. Only a column with evidence
         ≥ 0 can lift a cell there (the rest of a cell's terms are negative), so only the
-        cells of those columns' runs are summed, entry by entry (the proxy's path)."""
-        s = np.asarray(sims, dtype=np.float32)
+        cells of those columns' runs are summed, entry by entry (the proxy's path). A map
+        that claims nothing is read again at the config's ``fallback_offset``."""
         if self.config.estimator == "paper" or self._by_cell is None:
-            lo, covered = self.logodds(s)
+            lo, covered = self.logodds(sims)
             near = np.flatnonzero(covered.ravel() & (lo.ravel() > -1e-3))
             return near, lo.ravel()[near]
-        if s.ndim != 3 or s.shape[0] != len(self) or s.shape[1:] != self.block_range.shape[1:]:
-            raise ValueError(f"similarities {s.shape} do not match the stacked views")
-        best_row, g = self._column_evidence(s)
+        s = self._checked(sims)
+        cand, lo = self._peaks(s, self.config, self._by_cell)
+        again = _fallback(self.config)
+        if again is not None and not _claims(lo):
+            cand, lo = self._peaks(s, again, self._by_cell)
+        return cand, lo
+
+    def _peaks(
+        self, s: np.ndarray, cfg: ObjectMapConfig, by_cell: tuple[np.ndarray, ...]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        best_row, g = self._column_evidence(s, cfg)
         lifting = np.flatnonzero(g >= 0)
         run = lifting * s.shape[1] + best_row[lifting]
         index = _concat_runs(self._run_start.ravel()[run], self._run_len.ravel()[run])
@@ -519,7 +591,7 @@ class StackedViews:
         mark = np.zeros(self.grid.rows * self.grid.cols, dtype=bool)
         mark[self._cells[index]] = True
         cand = np.flatnonzero(mark)
-        first, column, in_run, seen_free = self._by_cell
+        first, column, in_run, seen_free = by_cell
         count = first[cand + 1] - first[cand]
         entry = _concat_runs(first[cand], count)
         col = column[entry]
@@ -528,7 +600,7 @@ class StackedViews:
         # times 0 where its column's best row does not take the cell (a sum of +-0 is 0).
         terms = g.astype(np.float64)[col]
         up = None
-        if self.config.fusion == "max":
+        if cfg.fusion == "max":
             up = np.maximum(terms, 0.0)  # the evidence for: a cell's strongest entry counts
             terms -= up  # the rest is evidence against, summed with the seen-free terms
             up *= taken
@@ -540,10 +612,12 @@ class StackedViews:
             lo += np.maximum.reduceat(up, np.cumsum(count) - count)
         return cand, lo.astype(np.float32)
 
-    def _column_evidence(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _column_evidence(
+        self, s: np.ndarray, cfg: ObjectMapConfig
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Per (view, column), flat: the feature row of its best similarity and its evidence."""
         best_row, best = _argmax_rows(s)
-        return best_row.ravel(), self._g(best).ravel()
+        return best_row.ravel(), self._g(best, cfg).ravel()
 
 
 #: Feature rows a per-entry bit mask can hold (taller feature maps sum every cell).
