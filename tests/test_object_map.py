@@ -631,7 +631,7 @@ def test_block_ranges_are_each_blocks_quantile_of_its_finite_ranges(
 @given(
     st.integers(0, 10_000),
     st.sampled_from(["bearing", "paper"]),
-    st.floats(-2.0, 6.0),
+    st.floats(-9.0, 6.0),
     st.sampled_from(["sum", "max"]),
     st.sampled_from([None, 1.0]),
 )
