@@ -525,7 +525,7 @@ def test_a_map_that_claims_nothing_is_read_again_at_the_fallback_offset() -> Non
         ({"range_quantile": float("nan")}, "range_quantile nan"),
     ],
 )
-def test_a_bad_fallback_offset_is_refused_when_the_config_is_made(
+def test_a_bad_fallback_offset_or_range_quantile_is_refused_when_the_config_is_made(
     kw: dict[str, object], match: str
 ) -> None:
     with pytest.raises(ConnavError, match=match):

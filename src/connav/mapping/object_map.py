@@ -429,7 +429,10 @@ class StackedViews:
     """The geometry of many views stacked once, so that the map of any query is a few
     vectorised steps (the proxy's path: one history, many targets). ``logodds(sims)`` equals
     adding every view to an :class:`ObjectMap` with the same config, to float rounding (a test
-    checks it).
+    checks it). The distances here are float32, so a cell within rounding of the edge of a
+    column's ± ``surface_band_m`` may fall in the band here and out of it there, or the other
+    way (on the validation houses' 320 teacher maps: a few cells in 56 of them, never a cell
+    above even odds).
 
     What does not depend on the target is computed here, once. For ``bearing`` a query's map
     is a constant (the "seen free" evidence, −``free_evidence`` per covering view) plus, for
