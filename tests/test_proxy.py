@@ -308,3 +308,31 @@ def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  #
         prob, cov = answers.dense_probability(unit)
         assert np.array_equal(prob, expit(lo_all).astype(np.float32))
         assert np.array_equal(cov, covered)
+
+
+def test_a_drive_that_claims_nothing_is_read_again_from_the_lower_offset() -> None:
+    """Validation house 2000, start_goal, target 3: the teacher's drive (12 views at 224 px)
+    sees the target once and no cell reaches even odds at offset 6, so without the second
+    reading the proxy has nothing to send; read again from 4, the served answer's best cell
+    lies 0.15 m from the target (measured; within 1 m asserted)."""
+    import dataclasses
+
+    from connav.config import WorldConfig
+    from connav.geometry import SE2
+    from connav.mapping.object_map import TEACHER_MAP_CONFIG
+    from connav.world.houses import generate_house
+
+    world = WorldConfig()
+    scene = generate_house(2000, world)
+    runner = EpisodeRunner(scene, world)
+    ep = make_episode(scene, runner.sim.nav, runner.sim.renderer, 3, "start_goal", 0)
+    history = runner.teacher_history(ep, 224)
+    code = runner.target_code(3)
+    once = dataclasses.replace(TEACHER_MAP_CONFIG, fallback_offset=None)
+    assert len(StudentProxy(history, runner.matcher, map_config=once).object_map(code).indices) == 0
+    served = StudentProxy(history, runner.matcher).object_map(code)
+    assert len(served.indices) > 0
+    dense = served.dense()
+    best = np.unravel_index(int(np.argmax(dense)), dense.shape)
+    xy = SE2(*ep.teacher_path[0]).apply(served.grid.cell_to_world(np.array([best]))[0])
+    assert float(np.hypot(*(xy - scene.object(3).centre[:2]))) < 1.0
