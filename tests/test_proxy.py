@@ -310,21 +310,30 @@ def test_the_column_major_rows_answer_as_the_views_own_layout(setup) -> None:  #
         assert np.array_equal(cov, covered)
 
 
-def test_a_drive_that_claims_nothing_is_read_again_from_the_lower_offset() -> None:
+@pytest.fixture(scope="module")
+def validation_house():  # type: ignore[no-untyped-def]
+    """Validation house 2000 and an episode runner on it (the real renderer and CNN)."""
+    from connav.config import WorldConfig
+    from connav.world.houses import generate_house
+
+    world = WorldConfig()
+    scene = generate_house(2000, world)
+    return scene, EpisodeRunner(scene, world)
+
+
+def test_a_drive_that_claims_nothing_is_read_again_from_the_lower_offset(
+    validation_house,  # type: ignore[no-untyped-def]
+) -> None:
     """Validation house 2000, start_goal, target 3: the teacher's drive (12 views at 224 px)
     sees the target once and no cell reaches even odds at offset 6, so without the second
     reading the proxy has nothing to send; read again from 4, the served answer's best cell
     lies 0.15 m from the target (measured; within 1 m asserted)."""
     import dataclasses
 
-    from connav.config import WorldConfig
     from connav.geometry import SE2
     from connav.mapping.object_map import TEACHER_MAP_CONFIG
-    from connav.world.houses import generate_house
 
-    world = WorldConfig()
-    scene = generate_house(2000, world)
-    runner = EpisodeRunner(scene, world)
+    scene, runner = validation_house
     ep = make_episode(scene, runner.sim.nav, runner.sim.renderer, 3, "start_goal", 0)
     history = runner.teacher_history(ep, 224)
     code = runner.target_code(3)
@@ -336,3 +345,31 @@ def test_a_drive_that_claims_nothing_is_read_again_from_the_lower_offset() -> No
     best = np.unravel_index(int(np.argmax(dense)), dense.shape)
     xy = SE2(*ep.teacher_path[0]).apply(served.grid.cell_to_world(np.array([best]))[0])
     assert float(np.hypot(*(xy - scene.object(3).centre[:2]))) < 1.0
+
+
+def test_the_stacked_map_equals_the_map_built_view_by_view_at_the_bands_edges(
+    validation_house,  # type: ignore[no-untyped-def]
+) -> None:
+    """Validation house 2000, start, target 6, its drive's 224 px views in the house's own
+    frame and grid (as ``connav head report`` maps them): two cells lie at the edge of a
+    column's band, where the stacked map once compared distances in float32 and the
+    view-by-view map in float64, and the two differed there by a whole term (4.0). Now the
+    same cells are in the band, and the maps are equal to float rounding of the sums."""
+    from connav.geometry import SE2
+    from connav.mapping.object_map import TEACHER_MAP_CONFIG, ObjectMap, StackedViews
+
+    scene, runner = validation_house
+    ep = make_episode(scene, runner.sim.nav, runner.sim.renderer, 6, "start", 0)
+    camera = runner.config.with_camera_px(224).camera
+    poses = [SE2(*p) for p in ep.teacher_path]
+    views = [runner.sim.renderer.render(p, camera) for p in poses]
+    rgb = np.stack([v.rgb for v in views])
+    sims = runner.matcher.scores(runner.target_code(6), runner.matcher.view_codes(rgb))
+    grid = runner.sim.nav.grid
+    om = ObjectMap(grid, camera, TEACHER_MAP_CONFIG)
+    geometries = [om.view_geometry(v.depth_m, p, s.shape) for v, p, s in zip(views, poses, sims)]
+    for g, s in zip(geometries, sims):
+        om.add_view(None, None, s, geometry=g)
+    lo, covered = StackedViews(grid, TEACHER_MAP_CONFIG, geometries).logodds(sims)
+    np.testing.assert_allclose(lo, om.logodds(), atol=1e-4)
+    assert np.array_equal(covered, om.covered())

@@ -429,10 +429,8 @@ class StackedViews:
     """The geometry of many views stacked once, so that the map of any query is a few
     vectorised steps (the proxy's path: one history, many targets). ``logodds(sims)`` equals
     adding every view to an :class:`ObjectMap` with the same config, to float rounding (a test
-    checks it). The distances here are float32, so a cell within rounding of the edge of a
-    column's ± ``surface_band_m`` may fall in the band here and out of it there, or the other
-    way (on the validation houses' 320 teacher maps: a few cells in 56 of them, never a cell
-    above even odds).
+    checks it); its band tests are made in ObjectMap's precision, so both put the same cells
+    in a column's ± ``surface_band_m``, at the band's edges too.
 
     What does not depend on the target is computed here, once. For ``bearing`` a query's map
     is a constant (the "seen free" evidence, −``free_evidence`` per covering view) plus, for
@@ -456,7 +454,9 @@ class StackedViews:
         n = [len(g.cells) for g in geometries]
         view = np.repeat(np.arange(len(geometries), dtype=np.int64), n)
         cells = np.concatenate([g.cells for g in geometries]).astype(np.int64)
-        dist = np.concatenate([g.dist for g in geometries]).astype(np.float32)
+        # Distances in float64 and ranges as ObjectMap.add_view has them, so that its band
+        # tests and these agree on every cell, the band's edges included.
+        dist = np.concatenate([g.dist for g in geometries]).astype(np.float64)
         feat_col = np.concatenate([g.feat_col for g in geometries]).astype(np.int64)
         surf = np.concatenate([g.surf for g in geometries]).astype(np.float32)
         self.block_range = np.stack([g.block_range for g in geometries]).astype(np.float32)
@@ -487,7 +487,7 @@ class StackedViews:
         first = np.searchsorted(column, np.arange(groups))
         self._run_start = np.empty((groups, h), dtype=np.int64)
         self._run_len = np.empty((groups, h), dtype=np.int64)
-        flat_range = self.block_range.transpose(0, 2, 1).reshape(groups, h)
+        flat_range = self.block_range.transpose(0, 2, 1).reshape(groups, h).astype(np.float64)
         in_run = np.zeros(len(cells), dtype=np.uint32)  # bit r: in its column's run of row r
         for r in range(h):
             # The same test as ObjectMap.add_view's, entry by entry: contiguous in distance.
