@@ -454,12 +454,13 @@ class StackedViews:
         n = [len(g.cells) for g in geometries]
         view = np.repeat(np.arange(len(geometries), dtype=np.int64), n)
         cells = np.concatenate([g.cells for g in geometries]).astype(np.int64)
-        # Distances in float64 and ranges as ObjectMap.add_view has them, so that its band
-        # tests and these agree on every cell, the band's edges included.
+        # Distances and ranges in the dtypes ObjectMap.add_view has them (float64 distances,
+        # the surface ranges as the depth gave them), so that its band tests and these agree
+        # on every cell, the band's edges included.
         dist = np.concatenate([g.dist for g in geometries]).astype(np.float64)
         feat_col = np.concatenate([g.feat_col for g in geometries]).astype(np.int64)
-        surf = np.concatenate([g.surf for g in geometries]).astype(np.float32)
-        self.block_range = np.stack([g.block_range for g in geometries]).astype(np.float32)
+        surf = np.concatenate([g.surf for g in geometries])
+        self.block_range = np.stack([g.block_range for g in geometries]).astype(np.float64)
         band = config.surface_band_m
         if config.estimator == "paper":
             keep = dist <= surf + band
@@ -487,7 +488,7 @@ class StackedViews:
         first = np.searchsorted(column, np.arange(groups))
         self._run_start = np.empty((groups, h), dtype=np.int64)
         self._run_len = np.empty((groups, h), dtype=np.int64)
-        flat_range = self.block_range.transpose(0, 2, 1).reshape(groups, h).astype(np.float64)
+        flat_range = self.block_range.transpose(0, 2, 1).reshape(groups, h)
         in_run = np.zeros(len(cells), dtype=np.uint32)  # bit r: in its column's run of row r
         for r in range(h):
             # The same test as ObjectMap.add_view's, entry by entry: contiguous in distance.
