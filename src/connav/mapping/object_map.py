@@ -532,14 +532,20 @@ class StackedViews:
         """``(logodds, covered)`` on the grid for ``(N, h, w)`` similarities (a map that
         claims nothing read again at the config's ``fallback_offset``, as ObjectMap does)."""
         s = self._checked(sims)
-        lo, covered = self._logodds(s, self.config)
+        rows = None if self.config.estimator == "paper" else self._column_rows(s)
+        lo, covered = self._logodds(s, rows, self.config)
         again = _fallback(self.config)
         if again is not None and not _claims(lo.ravel()):
-            lo, covered = self._logodds(s, again)
+            lo, covered = self._logodds(s, rows, again)
         return lo, covered
 
-    def _logodds(self, s: np.ndarray, cfg: ObjectMapConfig) -> tuple[np.ndarray, np.ndarray]:
-        if cfg.estimator == "paper":
+    def _logodds(
+        self,
+        s: np.ndarray,
+        rows: tuple[np.ndarray, np.ndarray] | None,
+        cfg: ObjectMapConfig,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if rows is None:  # the paper's estimator: one similarity per view
             g = self._g(s.reshape(len(s), -1).max(axis=1), cfg)
             if cfg.fusion == "sum":
                 lo = self._paper @ g
@@ -549,7 +555,8 @@ class StackedViews:
             return lo.reshape(self.grid.shape).astype(np.float32), self._covered.reshape(
                 self.grid.shape
             )
-        best_row, g = self._column_evidence(s, cfg)
+        best_row, best = rows
+        g = self._g(best, cfg)
         run = np.arange(len(g)) * s.shape[1] + best_row
         length = self._run_len.ravel()[run]
         index = _concat_runs(self._run_start.ravel()[run], length)
@@ -578,16 +585,22 @@ class StackedViews:
             near = np.flatnonzero(covered.ravel() & (lo.ravel() > -1e-3))
             return near, lo.ravel()[near]
         s = self._checked(sims)
-        cand, lo = self._peaks(s, self.config, self._by_cell)
+        rows = self._column_rows(s)  # the same for a second reading: only the offset differs
+        cand, lo = self._peaks(s, rows, self.config, self._by_cell)
         again = _fallback(self.config)
         if again is not None and not _claims(lo):
-            cand, lo = self._peaks(s, again, self._by_cell)
+            cand, lo = self._peaks(s, rows, again, self._by_cell)
         return cand, lo
 
     def _peaks(
-        self, s: np.ndarray, cfg: ObjectMapConfig, by_cell: tuple[np.ndarray, ...]
+        self,
+        s: np.ndarray,
+        rows: tuple[np.ndarray, np.ndarray],
+        cfg: ObjectMapConfig,
+        by_cell: tuple[np.ndarray, ...],
     ) -> tuple[np.ndarray, np.ndarray]:
-        best_row, g = self._column_evidence(s, cfg)
+        best_row, best = rows
+        g = self._g(best, cfg)
         lifting = np.flatnonzero(g >= 0)
         run = lifting * s.shape[1] + best_row[lifting]
         index = _concat_runs(self._run_start.ravel()[run], self._run_len.ravel()[run])
@@ -616,12 +629,11 @@ class StackedViews:
             lo += np.maximum.reduceat(up, np.cumsum(count) - count)
         return cand, lo.astype(np.float32)
 
-    def _column_evidence(
-        self, s: np.ndarray, cfg: ObjectMapConfig
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Per (view, column), flat: the feature row of its best similarity and its evidence."""
+    def _column_rows(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per (view, column), flat: the feature row of its best similarity and that
+        similarity (what the evidence is read from, under any offset)."""
         best_row, best = _argmax_rows(s)
-        return best_row.ravel(), self._g(best, cfg).ravel()
+        return best_row.ravel(), best.ravel()
 
 
 #: Feature rows a per-entry bit mask can hold (taller feature maps sum every cell).
