@@ -210,6 +210,7 @@ def test_cli_episode_run_writes_metrics_and_picture(tmp_path: Path, house) -> No
         (["--method", "teleport"], "unknown method"),
         (["--scenario", "elsewhere"], "unknown scenario"),
         (["--start", "0.05,0.05,0"], "outside the house|inside a wall|not on free floor"),
+        (["--camera-px", "8"], "AgentConfig.camera_px must be an integer 32..1024"),
     ],
 )
 def test_cli_episode_run_bad_input(tmp_path: Path, house, args: list[str], message: str) -> None:  # type: ignore[no-untyped-def]
@@ -249,7 +250,8 @@ def test_the_robot_footprint_is_free_floor_near_the_grid_edge_too(runner: Episod
     student = runner.run(target, "start", "wo_merge", 0, AgentConfig(max_steps=2)).student
     grid, res_m = student.grid, student.grid.resolution_m
     radius_cells = runner.config.robot.radius_m / res_m
-    no_return = np.zeros((runner.config.camera.height_px, runner.config.camera.width_px))
+    cam = student.world.camera  # the student's own (224 px), not the runner's
+    no_return = np.zeros((cam.height_px, cam.width_px))
     rows, cols = np.mgrid[0 : grid.rows, 0 : grid.cols]
     whole = int(disk_cells(radius_cells).sum())
     cases = {(grid.rows // 2, grid.cols // 2): whole, (0, grid.cols - 1): None, (-40, -40): 0}

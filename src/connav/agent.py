@@ -58,6 +58,12 @@ OBJECT_MAP_VIEWS = ("look_around", "every")
 # "search": the detector-aware student (connav.search_student), the default; "paper": the
 # paper's student exactly as written (this module's Student), kept as the paper preset.
 STUDENTS = ("search", "paper")
+# Each student's camera side [px] when ``AgentConfig.camera_px`` is None. The default student
+# reads 224 px views: a target 3 m away spans a few of the CNN's 7 x 7 cells there, against
+# less than one of its 4 x 4 at 128 px (docs/navigation.md). The paper's student keeps the
+# 128 px its published rows were run with.
+STUDENT_CAMERA_PX = {"search": 224, "paper": 128}
+MIN_CAMERA_PX, MAX_CAMERA_PX = 32, 1024
 _PLANNER_OF = {"wo_merge": "info_gain", "frontier": "random_frontier", "proposed": "info_gain"}
 
 
@@ -93,7 +99,8 @@ class LocalizeConfig:
     again_after_m: float | None = 5.0
     confirm_within_m: float | None = 1.0
     confirm_tries: int = 2
-    image: ImageEncoding = field(default_factory=lambda: ImageEncoding(75, None, "webp"))
+    # 128 px on the wire whatever the camera's side (a 224 px view would send ~3x the bytes).
+    image: ImageEncoding = field(default_factory=lambda: ImageEncoding(75, 128, "webp"))
 
     def __post_init__(self) -> None:
         for name in ("views", "subgoal_views", "confirm_tries"):
@@ -138,14 +145,33 @@ class AgentConfig:
     # The shipped cell head (``connav.perception.cellhead.SHIPPED_HEADS``) of the student's
     # object map, of the target code it sends, and so of the teacher's answers.
     cell_head: str = DEFAULT_HEAD
+    # The side of the student camera's square images [px]: what its CNN reads and what its
+    # maps take the depth of (the world's camera gives the rest: field of view, height,
+    # pitch). None: its student's own (STUDENT_CAMERA_PX).
+    camera_px: int | None = None
 
     def __post_init__(self) -> None:
         if self.student not in STUDENTS:
             raise ConnavError(f"unknown student {self.student!r} (known: {', '.join(STUDENTS)})")
+        px = self.camera_px
+        if px is not None and (
+            isinstance(px, bool)
+            or not isinstance(px, int)
+            or not MIN_CAMERA_PX <= px <= MAX_CAMERA_PX
+        ):
+            raise ConnavError(
+                f"AgentConfig.camera_px must be an integer {MIN_CAMERA_PX}..{MAX_CAMERA_PX} "
+                f"[px] or None, got {px!r}"
+            )
         if self.cell_head not in SHIPPED_HEADS:
             raise ConnavError(
                 f"unknown cell_head {self.cell_head!r} (known: {', '.join(SHIPPED_HEADS)})"
             )
+
+    @property
+    def camera_side_px(self) -> int:
+        """The student camera's side [px]: ``camera_px``, or its student's own."""
+        return STUDENT_CAMERA_PX[self.student] if self.camera_px is None else self.camera_px
 
 
 @dataclass
@@ -198,6 +224,12 @@ class Student:
             raise ConnavError(
                 f"unknown object_map_views {config.object_map_views!r} "
                 f"(known: {', '.join(OBJECT_MAP_VIEWS)})"
+            )
+        if sim.config.camera != world.camera:
+            # The maps read the views with ``world``'s camera: it must be the one rendering.
+            raise ConnavError(
+                f"the student's camera ({world.camera.width_px} px) is not the simulator's "
+                f"({sim.config.camera.width_px} px): set it with IndoorSim.use_camera"
             )
         self.sim = sim
         self.target_code = target_code
@@ -442,7 +474,7 @@ class Student:
         """One action; True when the episode is over (success or budget). ``looking``: the
         action is a turn of a look-around."""
         rgb = self._wants_rgb(looking)
-        stride = 1 if rgb else self.occupancy.config.pixel_stride
+        stride = 1 if rgb else self.occupancy.stride_px
         obs = self.sim.step(action, rgb=rgb, depth_stride=stride)
         self.trace.steps += 1
         self.collided = obs.collided

@@ -60,6 +60,13 @@ def episode_run(
     student: Annotated[
         str, typer.Option(help="search (the default student) | paper (the paper's, as written).")
     ] = "search",
+    camera_px: Annotated[
+        int | None,
+        typer.Option(
+            help="The student camera's side [px] (default: its student's own, 224 for search, "
+            "128 for paper)."
+        ),
+    ] = None,
     ros_maps: Annotated[
         Path | None,
         typer.Option(
@@ -115,7 +122,7 @@ def episode_run(
         transfer = TransferConfig(
             localizer=localizer or "synthetic", p_error=pe, choice=teacher_choice
         )
-        agent = AgentConfig(student=student)
+        agent = AgentConfig(student=student, camera_px=camera_px)
         runner = EpisodeRunner(Scene.load(scene))
         res = runner.run(
             target,

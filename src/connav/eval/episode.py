@@ -422,27 +422,34 @@ class EpisodeRunner:
             # student sets out and shared by every episode on it: not the episode's time.
             t0 = time.perf_counter()
         code = self.target_code(target_id, acfg.cell_head)
-        first = self.sim.reset(episode.student_start)
-        chosen: int | None = 0 if clients else None
-        if len(clients) > 1:
-            chosen = self._choose_teacher(clients, tcfg, code, first, acfg, [seed, target_id])
-        client = None if chosen is None else clients[chosen]
-        cls = SearchStudent if acfg.student == "search" else Student
-        student = cls(
-            self.sim,
-            code,
-            self.matcher_for(acfg.cell_head),
-            acfg,
-            self.config,
-            rng,
-            client,
-            None if self._view_codes is None else self._view_codes.setdefault(acfg.cell_head, {}),
-            tcfg.answer_form,
-            self._depth_memo,
-        )
+        # The student's camera side (AgentConfig.camera_px); the runner's camera is restored
+        # after the episode (a teacher's history, an environment's views use it).
+        world = self.config.with_camera_px(acfg.camera_side_px)
+        camera_before = self.sim.use_camera(world.camera)
         try:
+            first = self.sim.reset(episode.student_start)
+            chosen: int | None = 0 if clients else None
+            if len(clients) > 1:
+                chosen = self._choose_teacher(clients, tcfg, code, first, acfg, [seed, target_id])
+            client = None if chosen is None else clients[chosen]
+            cls = SearchStudent if acfg.student == "search" else Student
+            student = cls(
+                self.sim,
+                code,
+                self.matcher_for(acfg.cell_head),
+                acfg,
+                world,
+                rng,
+                client,
+                None
+                if self._view_codes is None
+                else self._view_codes.setdefault(acfg.cell_head, {}),
+                tcfg.answer_form,
+                self._depth_memo,
+            )
             trace = student.run(target_id, first)
         finally:
+            self.sim.use_camera(camera_before)
             for r in remotes:
                 r.close()
         metrics = episode_metrics(

@@ -6,7 +6,8 @@ Frames follow REP 103 (x forward, y left, z up, metres); the grid is a
 
 One update (:meth:`OccupancyMap.update`):
 
-1. Every ``pixel_stride``-th row and column of the depth image is back-projected through the
+1. Every ``pixel_stride``-th row and column of the depth image (by default every 2nd of a 128 px
+   camera, every 4th of a 224 px one: :func:`default_stride_px`) is back-projected through the
    pinhole model of :func:`connav.world.render.pinhole_directions` to a 3-D point in the map
    frame: the camera sits ``camera.height_m`` above the robot's position, pitched by
    ``camera.pitch_deg`` and yawed with the robot, exactly as the renderer casts its rays.
@@ -63,7 +64,9 @@ class OccupancyConfig:
     occupied_above: float = 0.6  # log-odds > this → occupied
     free_below: float = -0.4  # log-odds <= this → free (inclusive: one default miss is free)
     max_range_m: float = 4.0  # returns farther than this (3-D range) are ignored
-    pixel_stride: int = 2  # use every n-th row and column of the depth image
+    # Use every n-th row and column of the depth image; None: ``default_stride_px`` of the
+    # camera (the same angular spacing whatever its side).
+    pixel_stride: int | None = None
     obstacle_min_z_m: float = 0.05  # returns at or below this height are floor
     obstacle_max_z_m: float = 1.0  # returns above this height do not block the robot
     # Free-space samples along each ray, every this many cells: 1 cell leaves out ~0.5 % of
@@ -108,7 +111,7 @@ class OccupancyConfig:
             )
         if self.max_range_m <= 0:
             raise ValueError(f"OccupancyConfig.max_range_m must be > 0, got {self.max_range_m}")
-        if (
+        if self.pixel_stride is not None and (
             isinstance(self.pixel_stride, bool)
             or not isinstance(self.pixel_stride, int)
             or self.pixel_stride < 1
@@ -121,6 +124,12 @@ class OccupancyConfig:
                 "OccupancyConfig needs obstacle_min_z_m < obstacle_max_z_m, got "
                 f"{self.obstacle_min_z_m} and {self.obstacle_max_z_m}"
             )
+
+
+def default_stride_px(camera: CameraConfig) -> int:
+    """Every how many pixels the map samples ``camera``'s depth: every 2nd of a 128 px camera,
+    scaled with its side (4 for 224 px), so that a larger camera costs no more per update."""
+    return max(1, round(2 * camera.width_px / 128))
 
 
 class OccupancyMap:
@@ -142,7 +151,11 @@ class OccupancyMap:
         # What the memoised update depends on besides the image and the pose.
         self._memo_kind = ("occupancy", grid, camera, self.config)
         self.logodds = np.zeros(grid.shape, dtype=np.float32)
-        s = self.config.pixel_stride
+        s = self.stride_px = (
+            default_stride_px(camera)
+            if self.config.pixel_stride is None
+            else self.config.pixel_stride
+        )
         h, w = camera.height_px, camera.width_px
         image_rays = pinhole_directions(w, h, camera.hfov_deg).astype(np.float64)
         local = image_rays.reshape(h, w, 3)[::s, ::s].reshape(-1, 3)  # (P, 3) unit, camera frame
@@ -180,7 +193,7 @@ class OccupancyMap:
         """The flat indices of the cells one (checked) depth image touches, once each, and
         whether each is hit (else seen through); read-only arrays (they may be memoised)."""
         cfg, grid = self.config, self.grid
-        s = cfg.pixel_stride
+        s = self.stride_px
         depth = d[::s, ::s].reshape(-1).astype(np.float64)
         with np.errstate(invalid="ignore"):  # NaN compares False: no return
             valid = np.isfinite(depth) & (depth > 0)

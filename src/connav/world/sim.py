@@ -26,6 +26,7 @@ Another backend (habitat-sim, for users who have it) implements the same interfa
 from __future__ import annotations
 
 import abc
+import dataclasses
 import math
 from collections import OrderedDict
 from collections.abc import Callable
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from connav.config import WorldConfig
+from connav.config import CameraConfig, WorldConfig
 from connav.errors import ConnavError
 from connav.geometry import SE2
 from connav.world.navgrid import NavGrid
@@ -139,6 +140,15 @@ class IndoorSim(Simulator):
         self.recent_views: list[tuple[np.ndarray, SE2]] = []
         self._footprints: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.render_cache: RenderCache | None = None  # see RenderCache (a sweep sets one)
+
+    def use_camera(self, camera: CameraConfig) -> CameraConfig:
+        """Render with ``camera`` from now on (a student's own camera side, say); returns the
+        camera used until now, to restore it."""
+        before = self.config.camera
+        if camera != before:
+            self.config = dataclasses.replace(self.config, camera=camera)
+            self._detector_dirs = detector_fan(self.config).astype(np.float32)
+        return before
 
     # ------------------------------------------------------------------ ground truth
     def true_pose_world(self) -> SE2:
