@@ -13,7 +13,9 @@ import torch
 from connav.data.cellhead_data import SampleConfig, block_labels
 from connav.errors import ConnavError
 from connav.perception.cellhead import (
+    DEFAULT_HEAD,
     DEFAULT_RECORD_FILE,
+    SHIPPED_HEADS,
     CellHead,
     CellHeadConfig,
     CellMatcher,
@@ -166,16 +168,23 @@ def test_shipped_head_was_trained_on_other_houses() -> None:
     assert not seeds & VALIDATION_HOUSES, "the validation houses must stay unseen"
 
 
-def test_shipped_head_has_its_training_record_beside_it() -> None:
+@pytest.mark.parametrize("name", ["colour", "closeups"])
+def test_shipped_head_has_its_training_record_beside_it(name: str) -> None:
     from importlib import resources
 
-    ref = resources.files("connav.perception").joinpath("weights", DEFAULT_RECORD_FILE)
+    record_file = SHIPPED_HEADS[name].replace(".pt", ".json")
+    if name == DEFAULT_HEAD:
+        assert record_file == DEFAULT_RECORD_FILE
+    ref = resources.files("connav.perception").joinpath("weights", record_file)
     record = json.loads(ref.read_text())
-    head = load_cell_head()
+    head = load_cell_head(name=name)
+    assert not set(record["seeds"]) & (set(range(8)) | VALIDATION_HOUSES)
     assert record["seeds"] == head.meta["seeds"]
     assert record == head.meta["record"]  # the file and the weights tell the same story
     assert record["head"] == dataclasses.asdict(head.config)
     assert record["sample"]["variants"] >= 1 and record["train"]["steps"] >= 1
+    # The close-ups head says how many close-ups a target gave as views; the colour head none.
+    assert (record.get("closeups") or {}).get("per_target", 0) == (2 if name == "closeups" else 0)
     val = record["validation"]
     assert val["house"] in VALIDATION_HOUSES and val["targets"] >= 20
     assert 0.0 <= val["within_1m_start"] <= 1.0 and 0.0 <= val["within_1m_start_goal"] <= 1.0
@@ -212,6 +221,7 @@ def test_the_shipped_heads_by_name() -> None:
     from connav.eval.runner import preset
 
     assert load_cell_head(name="colour").config.colour_bins > 0
+    assert load_cell_head(name="closeups").config.colour_bins > 0
     first = load_cell_head(name="features")
     assert first.config.colour_bins == 0 and not set(first.meta["seeds"]) & set(range(8))
     with pytest.raises(ConnavError, match="unknown cell head"):

@@ -53,6 +53,8 @@ def test_history_record_and_check(scene_dir: Path, tmp_path: Path) -> None:
 def test_head_commands_refuse_bad_arguments(tmp_path: Path) -> None:
     assert_error(run("head", "train", "--out", tmp_path / "h.pt", "--seeds", "5-1"), "seeds")
     assert_error(run("head", "train", "--out", tmp_path / "h.txt"), ".pt")
+    assert_error(run("head", "train", "--out", tmp_path / "h.pt", "--closeups", "-1"), "--closeups")
+    assert not list(tmp_path.iterdir())  # nothing rendered, nothing written
     assert_error(run("head", "eval", "--trajectory", "maze"), "unknown trajectory")
     assert_error(run("head", "eval", "--weights", tmp_path / "none.pt"), "not found")
 

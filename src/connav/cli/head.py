@@ -79,6 +79,12 @@ def head_train(
     seeds: Annotated[str, typer.Option(help="Training house seeds.")] = "1000-1023",
     views: Annotated[int, typer.Option(help="Views rendered per house.")] = 300,
     variants: Annotated[int, typer.Option(help="Close-ups per target.")] = 6,
+    closeups: Annotated[
+        int,
+        typer.Option(
+            help="Close-ups per target taken as views (0: robot views only, the 'colour' head)."
+        ),
+    ] = 2,
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     cache: Annotated[Path, typer.Option(help="Folder caching each house's features.")] = Path(
@@ -91,7 +97,7 @@ def head_train(
     """Train the per-cell head on renders of generated houses and write its training record
     beside it (reproduces the shipped one with the defaults; never train on the seeds you
     evaluate)."""
-    from connav.data.cellhead_data import SampleConfig
+    from connav.data.cellhead_data import CloseupSampleConfig, SampleConfig
     from connav.eval.head_training import train_and_record
     from connav.perception.cellhead import TrainConfig
 
@@ -99,6 +105,8 @@ def head_train(
         seed_list = parse_seeds(seeds)
         if views < 1 or steps < 1 or variants < 1:
             raise ConnavError("--views, --variants and --steps must be at least 1")
+        if closeups < 0:
+            raise ConnavError(f"--closeups must be 0 or more, got {closeups}")
         record = train_and_record(
             out,
             seed_list,
@@ -107,6 +115,7 @@ def head_train(
             cache,
             validate=validate,
             progress=lambda m: typer.echo(m, err=True),
+            closeups=CloseupSampleConfig(per_target=closeups) if closeups else None,
         )
     except (ConnavError, OSError) as exc:
         _fail(exc)

@@ -33,8 +33,9 @@ from connav.perception.cellhead import HouseSamples
 from connav.perception.colour import block_edges, cell_histograms, centre_histograms
 from connav.world.houses import generate_house
 from connav.world.navgrid import NavGrid
-from connav.world.render import Renderer
-from connav.world.targets import target_images
+from connav.world.render import Renderer, View
+from connav.world.scene import SceneObject
+from connav.world.targets import target_images, target_viewpoint, viewpoint_round
 
 #: What a cached house holds (2: colour histograms beside the features); part of its key.
 _VERSION = 2
@@ -51,6 +52,19 @@ class SampleConfig:
     max_yaw_offset_deg: float = 35.0
     min_fraction: float = 0.2
     max_background_fraction: float = 0.02
+
+
+@dataclass(frozen=True)
+class CloseupSampleConfig:
+    """Close-ups of the targets taken as *views*, beside the robot views: an image whose
+    middle the object fills, as a gallery close-up shows it (``connav.eval.retrieval``) or a
+    robot right in front of it. Each is taken ``60-120°`` further round the object than one of
+    its target images (image seeds ``seed * 1000 + i``), rendered at every size of
+    ``sizes`` and labelled cell by cell as the robot views are (``SampleConfig``'s
+    fractions)."""
+
+    per_target: int = 2
+    sizes: tuple[int, ...] = (128, 224)
 
 
 def block_labels(
@@ -98,13 +112,7 @@ def house_samples(
     """Render and featurise the training samples of the house of ``seed``."""
     world = config or WorldConfig()
     cfg = cfg or SampleConfig()
-    scene = generate_house(seed, world)
-    nav = NavGrid.from_scene(scene, world.robot, world.map.resolution_m)
-    renderer = Renderer(scene)
-    targets = list(scene.targets)
-    if not targets:
-        raise ConnavError(f"house {seed} has no targets")
-    target_ids = np.array([o.id for o in targets])
+    nav, renderer, targets, target_ids = _house(seed, world)
     feats, tcols = [], []
     for v in range(cfg.variants):
         _, images = target_images(targets, nav, renderer, seed * 1000 + v, world.target_image)
@@ -124,13 +132,89 @@ def house_samples(
     for size in cfg.sizes:
         cam = dataclasses.replace(world.camera, width_px=size, height_px=size)
         views = [renderer.render(p, cam) for p in poses]
-        rgb = np.stack([v.rgb for v in views])
-        fm = backbone.feature_map(rgb)
-        h, w = fm.shape[-2:]
-        cells[size] = fm.numpy().astype(np.float16)
-        labels[size] = np.stack([block_labels(v.object_id, target_ids, h, w, cfg) for v in views])
-        colours[size] = cell_histograms(rgb, int(h), int(w)).astype(np.float16)
+        cells[size], labels[size], colours[size] = _featurised(views, backbone, target_ids, cfg)
     return HouseSamples(np.stack(feats), cells, labels, np.stack(tcols), colours)
+
+
+def _house(
+    seed: int, world: WorldConfig
+) -> tuple[NavGrid, Renderer, list[SceneObject], np.ndarray]:
+    """The generated house of ``seed``: its nav grid, renderer, targets and their ids."""
+    scene = generate_house(seed, world)
+    targets = list(scene.targets)
+    if not targets:
+        raise ConnavError(f"house {seed} has no targets")
+    nav = NavGrid.from_scene(scene, world.robot, world.map.resolution_m)
+    return nav, Renderer(scene), targets, np.array([o.id for o in targets])
+
+
+def _featurised(
+    views: list[View], backbone: Backbone, target_ids: np.ndarray, cfg: SampleConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rendered views' float16 feature maps ``(N, C, h, w)``, int16 cell labels
+    ``(N, h, w)`` and float16 cell colour histograms ``(N, h, w, bins)``."""
+    rgb = np.stack([v.rgb for v in views])
+    fm = backbone.feature_map(rgb)
+    h, w = fm.shape[-2:]
+    labels = np.stack([block_labels(v.object_id, target_ids, h, w, cfg) for v in views])
+    colours = cell_histograms(rgb, int(h), int(w)).astype(np.float16)
+    return fm.numpy().astype(np.float16), labels, colours
+
+
+def closeup_samples(
+    seed: int,
+    backbone: Backbone,
+    config: WorldConfig | None = None,
+    cfg: CloseupSampleConfig | None = None,
+    labels: SampleConfig | None = None,
+) -> HouseSamples:
+    """Render and featurise the close-up views of the house of ``seed``
+    (``CloseupSampleConfig``); their ``target_features`` are empty (``(0, K, C)``): they
+    join a house's robot views, not its target images (:func:`with_closeups`)."""
+    world = config or WorldConfig()
+    cfg = cfg or CloseupSampleConfig()
+    lab = labels or SampleConfig()
+    nav, renderer, targets, target_ids = _house(seed, world)
+    icfg = world.target_image
+    looks = []
+    for i in range(cfg.per_target):
+        for o in targets:
+            base = target_viewpoint(
+                o, nav, renderer, np.random.default_rng([seed * 1000 + i, o.id]), icfg
+            )
+            other = viewpoint_round(
+                o, base, nav, renderer, np.random.default_rng([seed, o.id, i, 2]), icfg
+            )
+            if other is not None:
+                looks.append(other)
+    cells: dict[int, np.ndarray] = {}
+    label_maps: dict[int, np.ndarray] = {}
+    colours: dict[int, np.ndarray] = {}
+    for size in cfg.sizes:
+        views = [
+            renderer.render_look(np.array(v.eye), v.yaw_rad, v.pitch_rad, size, size, icfg.hfov_deg)
+            for v in looks
+        ]
+        cells[size], label_maps[size], colours[size] = _featurised(views, backbone, target_ids, lab)
+    channels = next(iter(cells.values())).shape[1] if cells else 0
+    empty = np.zeros((0, len(targets), channels), np.float16)
+    return HouseSamples(empty, cells, label_maps, None, colours)
+
+
+def with_closeups(house: HouseSamples, closeups: HouseSamples) -> HouseSamples:
+    """A house's samples with its close-up views appended to its robot views, size by size."""
+    sizes = set(house.cells) & set(closeups.cells)
+
+    def join(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        return {s: np.concatenate([a[s], b[s]]) if s in sizes and s in b else a[s] for s in a}
+
+    return HouseSamples(
+        house.target_features,
+        join(house.cells, closeups.cells),
+        join(house.labels, closeups.labels),
+        house.target_colours,
+        join(house.colours, closeups.colours),
+    )
 
 
 def save_samples(samples: HouseSamples, path: Path) -> None:
@@ -169,22 +253,39 @@ def cached_house_samples(
     config: WorldConfig | None = None,
     cfg: SampleConfig | None = None,
     progress: Callable[[int], None] | None = None,
+    closeups: CloseupSampleConfig | None = None,
 ) -> list[HouseSamples]:
-    """``house_samples`` for each seed, cached as ``cache_dir/house_<seed>.npz``."""
+    """``house_samples`` for each seed, cached as ``cache_dir/house_<seed>_<key>.npz``; with
+    ``closeups``, its close-up views (``closeup_samples``, cached beside them under their own
+    key) appended."""
     cache_dir.mkdir(parents=True, exist_ok=True)
     # The file name carries the settings, so a cache made with others is never reused.
     key = hashlib.sha256(
         repr((config or WorldConfig(), cfg or SampleConfig(), backbone.name, _VERSION)).encode()
     ).hexdigest()[:10]
+    # The close-ups' key holds the robot views' settings too (their labels' fractions).
+    ckey = hashlib.sha256(
+        repr(
+            (config or WorldConfig(), cfg or SampleConfig(), closeups, backbone.name, _VERSION)
+        ).encode()
+    ).hexdigest()[:10]
     out = []
     for seed in seeds:
         path = cache_dir / f"house_{seed}_{key}.npz"
         if path.is_file():
-            out.append(load_samples(path))
+            s = load_samples(path)
         else:
             s = house_samples(seed, backbone, config, cfg)
             save_samples(s, path)
-            out.append(s)
+        if closeups is not None:
+            cpath = cache_dir / f"closeups_{seed}_{ckey}.npz"
+            if cpath.is_file():
+                c = load_samples(cpath)
+            else:
+                c = closeup_samples(seed, backbone, config, closeups, cfg)
+                save_samples(c, cpath)
+            s = with_closeups(s, c)
+        out.append(s)
         if progress is not None:
             progress(seed)
     return out

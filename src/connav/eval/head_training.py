@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from connav.config import WorldConfig
-from connav.data.cellhead_data import SampleConfig, cached_house_samples
+from connav.data.cellhead_data import CloseupSampleConfig, SampleConfig, cached_house_samples
 from connav.data.episodes import SCENARIOS
 from connav.errors import ConnavError
 from connav.eval.calibration import reliability, score_pairs
@@ -85,6 +85,7 @@ def train_and_record(
     head: CellHeadConfig | None = None,
     validate: bool = True,
     progress: Callable[[str], None] | None = None,
+    closeups: CloseupSampleConfig | None = None,
 ) -> dict[str, Any]:
     """Render (cached), train, validate, and write the weights and their record together;
     returns the record."""
@@ -104,6 +105,7 @@ def train_and_record(
         cache,
         cfg=sample,
         progress=lambda s: say(f"house {s}: {time.perf_counter() - t0:.0f} s"),
+        closeups=closeups,
     )
     t1 = time.perf_counter()
     model: CellHead = train_cell_head(houses, train, head)
@@ -113,6 +115,7 @@ def train_and_record(
     record: dict[str, Any] = {
         "seeds": list(seeds),
         "sample": asdict(sample),
+        "closeups": None if closeups is None else asdict(closeups),
         "train": asdict(train),
         "head": asdict(model.config),
         "samples_s": round(t1 - t0, 1),

@@ -128,7 +128,11 @@ TEACHER_MAP_CONFIG = ObjectMapConfig(
     logit_offset=6.0, fusion="max", fallback_offset=4.0, range_quantile=0.35
 )
 #: The teacher's map for each shipped cell head (``SHIPPED_HEADS``): the first head's was 4.
-TEACHER_MAP_CONFIGS = {"colour": TEACHER_MAP_CONFIG, "features": ObjectMapConfig()}
+TEACHER_MAP_CONFIGS = {
+    "closeups": TEACHER_MAP_CONFIG,
+    "colour": TEACHER_MAP_CONFIG,
+    "features": ObjectMapConfig(),
+}
 
 #: The map settings for cosine similarities (the paper's, and the untrained ``learned`` and
 #: ``oracle`` ablations): per-query z-scores.

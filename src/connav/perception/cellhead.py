@@ -47,10 +47,13 @@ from connav.perception.colour import COLOUR_BINS, cell_histograms, centre_histog
 #: The file the package ships, trained for the default backbone, and its training record.
 DEFAULT_HEAD_FILE = "cell_head_efficientnet_lite0.pt"
 DEFAULT_RECORD_FILE = "cell_head_efficientnet_lite0.json"
-#: The heads the package ships, by name: ``colour`` (the default) and ``features``, the first
-#: head (features only), which the paper's preset keeps so that its published rows still hold.
+#: The heads the package ships, by name: ``colour`` (the default), ``closeups`` (trained on
+#: close-ups of the targets as views beside the robot views: better retrieval, not better
+#: maps on the evaluated houses, ``docs/object_map.md``) and ``features``, the first head
+#: (features only), which the paper's preset keeps so that its published rows still hold.
 SHIPPED_HEADS = {
     "colour": DEFAULT_HEAD_FILE,
+    "closeups": "cell_head_efficientnet_lite0_closeups.pt",
     "features": "cell_head_efficientnet_lite0_features.pt",
 }
 DEFAULT_HEAD = "colour"
