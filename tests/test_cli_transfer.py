@@ -134,3 +134,23 @@ def test_readme_proxy_example_runs(scene_dir: Path, tmp_path: Path, monkeypatch)
     exec(compile(block.group(1), "README.md", "exec"), {})
     assert (tmp_path / "teacher_map.png").stat().st_size > 1000
     assert list((tmp_path / "hist7" / ".connav").glob("codes-*.npy"))
+
+
+def test_head_train_defaults_to_the_default_head_s_recipe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without options ``head train`` trains what the shipped default head was trained with
+    (robot views only); ``--closeups 2`` the ``closeups`` head's recipe."""
+    import connav.eval.head_training as head_training
+
+    seen: list[object] = []
+
+    def fake(*args: object, **kwargs: object) -> dict[str, float]:
+        seen.append(kwargs["closeups"])
+        return {"samples_s": 0.0, "training_s": 0.0}
+
+    monkeypatch.setattr(head_training, "train_and_record", fake)
+    assert_ok(run("head", "train", "--out", tmp_path / "h.pt"))
+    assert_ok(run("head", "train", "--out", tmp_path / "h.pt", "--closeups", 2))
+    assert seen[0] is None
+    assert getattr(seen[1], "per_target", None) == 2

@@ -82,9 +82,10 @@ def head_train(
     closeups: Annotated[
         int,
         typer.Option(
-            help="Close-ups per target taken as views (0: robot views only, the 'colour' head)."
+            help="Close-ups per target taken as views (0: robot views only, the default "
+            "'colour' head; 2: the 'closeups' head)."
         ),
-    ] = 2,
+    ] = 0,
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     cache: Annotated[Path, typer.Option(help="Folder caching each house's features.")] = Path(
