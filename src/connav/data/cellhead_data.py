@@ -203,10 +203,9 @@ def closeup_samples(
 
 def with_closeups(house: HouseSamples, closeups: HouseSamples) -> HouseSamples:
     """A house's samples with its close-up views appended to its robot views, size by size."""
-    sizes = set(house.cells) & set(closeups.cells)
 
     def join(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-        return {s: np.concatenate([a[s], b[s]]) if s in sizes and s in b else a[s] for s in a}
+        return {s: np.concatenate([a[s], b[s]]) if s in b else a[s] for s in a}
 
     return HouseSamples(
         house.target_features,
@@ -259,26 +258,26 @@ def cached_house_samples(
     ``closeups``, its close-up views (``closeup_samples``, cached beside them under their own
     key) appended."""
     cache_dir.mkdir(parents=True, exist_ok=True)
-    # The file name carries the settings, so a cache made with others is never reused.
-    key = hashlib.sha256(
-        repr((config or WorldConfig(), cfg or SampleConfig(), backbone.name, _VERSION)).encode()
-    ).hexdigest()[:10]
+    world, sample = config or WorldConfig(), cfg or SampleConfig()
+
+    def key(*settings: object) -> str:
+        # The file name carries the settings, so a cache made with others is never reused.
+        return hashlib.sha256(
+            repr((world, *settings, backbone.name, _VERSION)).encode()
+        ).hexdigest()[:10]
+
     # The close-ups' key holds the robot views' settings too (their labels' fractions).
-    ckey = hashlib.sha256(
-        repr(
-            (config or WorldConfig(), cfg or SampleConfig(), closeups, backbone.name, _VERSION)
-        ).encode()
-    ).hexdigest()[:10]
+    views_key, closeups_key = key(sample), key(sample, closeups)
     out = []
     for seed in seeds:
-        path = cache_dir / f"house_{seed}_{key}.npz"
+        path = cache_dir / f"house_{seed}_{views_key}.npz"
         if path.is_file():
             s = load_samples(path)
         else:
             s = house_samples(seed, backbone, config, cfg)
             save_samples(s, path)
         if closeups is not None:
-            cpath = cache_dir / f"closeups_{seed}_{ckey}.npz"
+            cpath = cache_dir / f"closeups_{seed}_{closeups_key}.npz"
             if cpath.is_file():
                 c = load_samples(cpath)
             else:
