@@ -168,7 +168,7 @@ def test_shipped_head_was_trained_on_other_houses() -> None:
     assert not seeds & VALIDATION_HOUSES, "the validation houses must stay unseen"
 
 
-@pytest.mark.parametrize("name", ["colour", "closeups"])
+@pytest.mark.parametrize("name", ["colour", "closeups", "blocks"])
 def test_shipped_head_has_its_training_record_beside_it(name: str) -> None:
     from importlib import resources
 
@@ -183,8 +183,11 @@ def test_shipped_head_has_its_training_record_beside_it(name: str) -> None:
     assert record == head.meta["record"]  # the file and the weights tell the same story
     assert record["head"] == dataclasses.asdict(head.config)
     assert record["sample"]["variants"] >= 1 and record["train"]["steps"] >= 1
-    # The close-ups head says how many close-ups a target gave as views; the colour head none.
-    assert (record.get("closeups") or {}).get("per_target", 0) == (2 if name == "closeups" else 0)
+    # The close-ups heads say how many close-ups a target gave as views, and the blocks head
+    # at which blocks of cells they were learnt; the colour head had none.
+    closeups = record.get("closeups") or {}
+    assert closeups.get("per_target", 0) == (0 if name == "colour" else 2)
+    assert tuple(closeups.get("pools") or ()) == ((2, 3) if name == "blocks" else ())
     val = record["validation"]
     assert val["house"] in VALIDATION_HOUSES and val["targets"] >= 20
     assert 0.0 <= val["within_1m_start"] <= 1.0 and 0.0 <= val["within_1m_start_goal"] <= 1.0
@@ -222,6 +225,7 @@ def test_the_shipped_heads_by_name() -> None:
 
     assert load_cell_head(name="colour").config.colour_bins > 0
     assert load_cell_head(name="closeups").config.colour_bins > 0
+    assert load_cell_head(name="blocks").config.colour_bins > 0
     first = load_cell_head(name="features")
     assert first.config.colour_bins == 0 and not set(first.meta["seeds"]) & set(range(8))
     with pytest.raises(ConnavError, match="unknown cell head"):

@@ -54,6 +54,11 @@ def test_head_commands_refuse_bad_arguments(tmp_path: Path) -> None:
     assert_error(run("head", "train", "--out", tmp_path / "h.pt", "--seeds", "5-1"), "seeds")
     assert_error(run("head", "train", "--out", tmp_path / "h.txt"), ".pt")
     assert_error(run("head", "train", "--out", tmp_path / "h.pt", "--closeups", "-1"), "--closeups")
+    out = tmp_path / "h.pt"
+    assert_error(run("head", "train", "--out", out, "--closeup-blocks", "2,3"), "needs --closeups")
+    for bad, fragment in (("2,x", "whole numbers"), ("2", "one pool"), ("0,3", "one pool")):
+        args = ("--closeups", "2", "--closeup-blocks", bad)
+        assert_error(run("head", "train", "--out", out, *args), fragment)
     assert not list(tmp_path.iterdir())  # nothing rendered, nothing written
     assert_error(run("head", "eval", "--trajectory", "maze"), "unknown trajectory")
     assert_error(run("head", "eval", "--weights", tmp_path / "none.pt"), "not found")
@@ -140,7 +145,8 @@ def test_head_train_defaults_to_the_default_head_s_recipe(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Without options ``head train`` trains what the shipped default head was trained with
-    (robot views only); ``--closeups 2`` the ``closeups`` head's recipe."""
+    (robot views only); ``--closeups 2`` the ``closeups`` head's recipe, and with
+    ``--closeup-blocks 2,3`` the ``blocks`` head's."""
     import connav.eval.head_training as head_training
 
     seen: list[object] = []
@@ -152,5 +158,9 @@ def test_head_train_defaults_to_the_default_head_s_recipe(
     monkeypatch.setattr(head_training, "train_and_record", fake)
     assert_ok(run("head", "train", "--out", tmp_path / "h.pt"))
     assert_ok(run("head", "train", "--out", tmp_path / "h.pt", "--closeups", 2))
+    blocks = ("--closeups", 2, "--closeup-blocks", "2,3")
+    assert_ok(run("head", "train", "--out", tmp_path / "h.pt", *blocks))
     assert seen[0] is None
-    assert getattr(seen[1], "per_target", None) == 2
+    assert getattr(seen[1], "per_target", None) == 2 and getattr(seen[1], "pools", None) == ()
+    # The blocks head's recipe: the same close-ups, learnt at 2 x 2 (128 px) and 3 x 3 cells.
+    assert getattr(seen[2], "per_target", None) == 2 and getattr(seen[2], "pools", None) == (2, 3)

@@ -49,13 +49,37 @@ def test_tables_by_hand() -> None:
             "top5": 0.99,
             "erased_top1": 0.0192,
         },
+        {
+            "house": 1,
+            "measure": "retrieval",
+            "similarity": "head",
+            "pool": 3,
+            "gallery_px": 224,
+            "n": 104,
+            "top1": 0.9615,
+            "top5": 1.0,
+            "erased_top1": 0.0,
+        },
+        {
+            "house": 1,
+            "measure": "retrieval",
+            "similarity": "cosine",
+            "pool": 1,
+            "gallery_px": 224,
+            "n": 104,
+            "top1": 0.8,
+            "top5": 0.97,
+            "erased_top1": 0.02,
+        },
     ]
     lines = markdown_tables(rows).splitlines()
     assert lines[2] == "| 0 | episodes | start | 100 | 0.993 | 0.84 | 0.34 | 0.02 | 0.30 | 0.15 |"
     assert lines[3] == "| 0 | tour | – | 88 | 0.980 | 0.90 | 0.30 | 0.00 | 0.00 | 0.00 |"
     assert lines[4] == ""
-    assert lines[7] == "| 1 | head | 128 | 104 | 0.875 | 0.990 | 0.019 |"
-    assert len(lines) == 8
+    assert lines[7] == "| 1 | head | cells | 128 | 104 | 0.875 | 0.990 | 0.019 |"
+    assert lines[8] == "| 1 | head | blocks of 3 x 3 | 224 | 104 | 0.962 | 1.000 | 0.000 |"
+    assert lines[9] == "| 1 | cosine | image | 224 | 104 | 0.800 | 0.970 | 0.020 |"
+    assert len(lines) == 10
 
 
 def test_measures_are_checked() -> None:

@@ -99,3 +99,18 @@ def test_targets_of_a_generated_house_are_distinguishable() -> None:
     # The control: with the object erased from the target image, retrieval falls to about
     # chance (1 % top-1), so what is recognised is the object, not its room.
     assert res.erased_top1 <= 0.1, res.as_dict()
+
+
+def test_one_pool_per_similarity_or_one_for_all() -> None:
+    from connav.errors import ConnavError
+    from connav.eval.retrieval import evaluate_retrievals
+    from connav.perception.cellhead import load_cell_head
+
+    scene = generate_house(0)
+    backbone = make_backbone(DEFAULT_BACKBONE)
+    with pytest.raises(ConnavError, match="one pool per similarity"):
+        evaluate_retrievals(scene, backbone, 0, [None], pool=[1, 2])
+    matcher = CellMatcher(backbone, load_cell_head())
+    # A block larger than the gallery's feature map is refused for the head, not the cosine.
+    with pytest.raises(ConnavError, match="pool must be"):
+        evaluate_retrievals(scene, backbone, 0, [None, matcher], gallery_px=128, pool=[9, 5])

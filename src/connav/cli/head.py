@@ -73,6 +73,17 @@ def retrieval(
     typer.echo(json.dumps({**row, "gallery_px": gallery_size or size, **res.as_dict()}))
 
 
+def _block_sides(text: str) -> tuple[int, ...]:
+    """``--closeup-blocks``: comma-separated whole numbers of cells (empty: none)."""
+    parts = [p.strip() for p in text.split(",")] if text.strip() else []
+    try:
+        return tuple(int(p) for p in parts)
+    except ValueError:
+        raise ConnavError(
+            f"--closeup-blocks must be whole numbers of cells separated by commas, got {text!r}"
+        ) from None
+
+
 @head_app.command("train")
 def head_train(
     out: Annotated[Path, typer.Option(help="Weights file to write (.pt; its record: .json).")],
@@ -83,9 +94,17 @@ def head_train(
         int,
         typer.Option(
             help="Close-ups per target taken as views (0: robot views only, the default "
-            "'colour' head; 2: the 'closeups' head)."
+            "'colour' head; 2: the 'closeups' head, and with --closeup-blocks 2,3 the "
+            "'blocks' head)."
         ),
     ] = 0,
+    closeup_blocks: Annotated[
+        str,
+        typer.Option(
+            help="With --closeups: the close-ups are learnt at blocks of this many cells a side, "
+            "one per view size (128 px, 224 px), e.g. 2,3 (empty: single cells)."
+        ),
+    ] = "",
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     cache: Annotated[Path, typer.Option(help="Folder caching each house's features.")] = Path(
@@ -108,6 +127,9 @@ def head_train(
             raise ConnavError("--views, --variants and --steps must be at least 1")
         if closeups < 0:
             raise ConnavError(f"--closeups must be 0 or more, got {closeups}")
+        blocks = _block_sides(closeup_blocks)
+        if blocks and not closeups:
+            raise ConnavError("--closeup-blocks needs --closeups")
         record = train_and_record(
             out,
             seed_list,
@@ -116,7 +138,7 @@ def head_train(
             cache,
             validate=validate,
             progress=lambda m: typer.echo(m, err=True),
-            closeups=CloseupSampleConfig(per_target=closeups) if closeups else None,
+            closeups=CloseupSampleConfig(per_target=closeups, pools=blocks) if closeups else None,
         )
     except (ConnavError, OSError) as exc:
         _fail(exc)

@@ -29,7 +29,7 @@ from connav.errors import ConnavError
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2
 from connav.perception.backbones import Backbone
-from connav.perception.cellhead import HouseSamples
+from connav.perception.cellhead import HouseSamples, block_means
 from connav.perception.colour import block_edges, cell_histograms, centre_histograms
 from connav.world.houses import generate_house
 from connav.world.navgrid import NavGrid
@@ -65,13 +65,34 @@ class CloseupSampleConfig:
 
     per_target: int = 2
     sizes: tuple[int, ...] = (128, 224)
+    #: One per size of ``sizes``: the close-ups are learnt at blocks of this many cells a
+    #: side (every position, stride one cell; the head reads a block's mean features and
+    #: mean cell histograms, as retrieval by blocks reads a gallery image); empty: single
+    #: cells at every size.
+    pools: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.pools and (
+            len(self.pools) != len(self.sizes)
+            or any(isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in self.pools)
+        ):
+            raise ConnavError(
+                f"close-ups need one pool (a whole number of cells, at least 1) per size "
+                f"{self.sizes}, got {self.pools}"
+            )
 
 
 def block_labels(
-    object_id: np.ndarray, target_ids: np.ndarray, h: int, w: int, cfg: SampleConfig
+    object_id: np.ndarray,
+    target_ids: np.ndarray,
+    h: int,
+    w: int,
+    cfg: SampleConfig,
+    pool: int = 1,
 ) -> np.ndarray:
-    """``(h, w)`` int16 labels of one ``(H, W)`` object-id image split into ``h × w`` blocks:
-    index into ``target_ids``, ``-1`` background, ``-2`` ambiguous."""
+    """``(h - pool + 1, w - pool + 1)`` int16 labels of one ``(H, W)`` object-id image split
+    into ``h × w`` cells, of every block of ``pool × pool`` cells (stride one cell; 1: the
+    cells themselves): index into ``target_ids``, ``-1`` background, ``-2`` ambiguous."""
     hh, ww = object_id.shape
     block = (block_edges(hh, h)[:, None] * w + block_edges(ww, w)[None, :]).ravel()
     lookup = {int(t): i for i, t in enumerate(target_ids)}
@@ -79,15 +100,20 @@ def block_labels(
     oid = object_id.ravel()
     tix = np.where(oid >= 0, index[np.maximum(oid, 0)], -1)
     k = len(target_ids)
-    counts = np.bincount(block * (k + 1) + tix + 1, minlength=h * w * (k + 1)).reshape(h * w, -1)
+    per_cell = np.bincount(block * (k + 1) + tix + 1, minlength=h * w * (k + 1)).reshape(h, w, -1)
+    if pool > 1:  # a block's counts: the sum of its cells'
+        windows = np.lib.stride_tricks.sliding_window_view(per_cell, (pool, pool), axis=(0, 1))
+        per_cell = windows.sum(axis=(-2, -1))
+    bh, bw = per_cell.shape[:2]
+    counts = per_cell.reshape(bh * bw, -1)
     size = counts.sum(axis=1)
     frac = counts[:, 1:] / size[:, None]
     best = frac.argmax(axis=1)
-    best_frac = frac[np.arange(h * w), best]
-    labels = np.full(h * w, -2, dtype=np.int16)
+    best_frac = frac[np.arange(bh * bw), best]
+    labels = np.full(bh * bw, -2, dtype=np.int16)
     labels[frac.sum(axis=1) < cfg.max_background_fraction] = -1
     labels[best_frac >= cfg.min_fraction] = best[best_frac >= cfg.min_fraction]
-    return labels.reshape(h, w)
+    return labels.reshape(bh, bw)
 
 
 def _aimed_pose(nav: NavGrid, centre: np.ndarray, cfg: SampleConfig, rng: np.random.Generator):
@@ -149,16 +175,20 @@ def _house(
 
 
 def _featurised(
-    views: list[View], backbone: Backbone, target_ids: np.ndarray, cfg: SampleConfig
+    views: list[View], backbone: Backbone, target_ids: np.ndarray, cfg: SampleConfig, pool: int = 1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rendered views' float16 feature maps ``(N, C, h, w)``, int16 cell labels
-    ``(N, h, w)`` and float16 cell colour histograms ``(N, h, w, bins)``."""
+    ``(N, h, w)`` and float16 cell colour histograms ``(N, h, w, bins)``; with ``pool`` > 1,
+    those of every block of ``pool × pool`` cells (``block_means``), ``h - pool + 1`` a side."""
     rgb = np.stack([v.rgb for v in views])
     fm = backbone.feature_map(rgb)
-    h, w = fm.shape[-2:]
-    labels = np.stack([block_labels(v.object_id, target_ids, h, w, cfg) for v in views])
-    colours = cell_histograms(rgb, int(h), int(w)).astype(np.float16)
-    return fm.numpy().astype(np.float16), labels, colours
+    h, w = int(fm.shape[-2]), int(fm.shape[-1])
+    if pool > min(h, w):
+        raise ConnavError(f"a block of {pool} cells a side does not fit a view's {h} x {w} cells")
+    labels = np.stack([block_labels(v.object_id, target_ids, h, w, cfg, pool) for v in views])
+    fm, colours = block_means(fm, cell_histograms(rgb, h, w), pool)
+    assert colours is not None
+    return fm.numpy().astype(np.float16), labels, colours.astype(np.float16)
 
 
 def closeup_samples(
@@ -187,32 +217,48 @@ def closeup_samples(
             )
             if other is not None:
                 looks.append(other)
+    pools = cfg.pools or (1,) * len(cfg.sizes)
     cells: dict[int, np.ndarray] = {}
     label_maps: dict[int, np.ndarray] = {}
     colours: dict[int, np.ndarray] = {}
-    for size in cfg.sizes:
+    for size, pool in zip(cfg.sizes, pools, strict=True):
         views = [
             renderer.render_look(np.array(v.eye), v.yaw_rad, v.pitch_rad, size, size, icfg.hfov_deg)
             for v in looks
         ]
-        cells[size], label_maps[size], colours[size] = _featurised(views, backbone, target_ids, lab)
+        cells[size], label_maps[size], colours[size] = _featurised(
+            views, backbone, target_ids, lab, pool
+        )
     channels = next(iter(cells.values())).shape[1] if cells else 0
     empty = np.zeros((0, len(targets), channels), np.float16)
     return HouseSamples(empty, cells, label_maps, None, colours)
 
 
 def with_closeups(house: HouseSamples, closeups: HouseSamples) -> HouseSamples:
-    """A house's samples with its close-up views appended to its robot views, size by size."""
+    """A house's samples with its close-up views appended to its robot views, size by size.
+    Close-ups learnt at blocks (fewer than the views' cells a side) are padded to the views'
+    grid with cells labelled ambiguous (``-2``), which the loss leaves out."""
 
-    def join(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-        return {s: np.concatenate([a[s], b[s]]) if s in b else a[s] for s in a}
+    def padded(b: np.ndarray, like: np.ndarray, axes: tuple[int, int], value: float) -> np.ndarray:
+        pad = [(0, 0)] * b.ndim
+        for ax in axes:
+            pad[ax] = (0, like.shape[ax] - b.shape[ax])
+        return np.pad(b, pad, constant_values=value)
+
+    def join(
+        a: dict[int, np.ndarray], b: dict[int, np.ndarray], axes: tuple[int, int], value: float
+    ) -> dict[int, np.ndarray]:
+        return {
+            s: np.concatenate([a[s], padded(b[s], a[s], axes, value)]) if s in b else a[s]
+            for s in a
+        }
 
     return HouseSamples(
         house.target_features,
-        join(house.cells, closeups.cells),
-        join(house.labels, closeups.labels),
+        join(house.cells, closeups.cells, (2, 3), 0.0),
+        join(house.labels, closeups.labels, (1, 2), -2),
         house.target_colours,
-        join(house.colours, closeups.colours),
+        join(house.colours, closeups.colours, (1, 2), 0.0),
     )
 
 

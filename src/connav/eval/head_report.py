@@ -15,7 +15,8 @@ Three measures, each with its erased-object control, on one generated house:
   control erases the object from the target image.
 
 The maps use estimator ``bearing`` with the head's scores and the teacher map's settings
-(``TEACHER_MAP_CONFIG``); retrieval scores a gallery image by its best cell.
+(``TEACHER_MAP_CONFIG``); retrieval by the head scores a gallery image by its best cell, and
+again by its best block of ``BLOCK_CELLS`` cells a side.
 """
 
 from __future__ import annotations
@@ -34,6 +35,11 @@ from connav.world.houses import generate_house
 MEASURES = ("episodes", "tour", "retrieval")
 #: The gallery sizes of retrieval: the student's camera and the teacher's [px].
 GALLERY_PX = (128, 224)
+#: Retrieval by blocks: a gallery image scored by its best block of this many cells a side,
+#: by gallery size [px] (chosen on the validation houses 2000-2001, ``docs/retrieval.md``: a
+#: close-up's object spans most of a 224 px image's 7 x 7 cells, and a block reads it at
+#: its scale).
+BLOCK_CELLS = {128: 2, 224: 4}
 #: The similarity the maps are built with: (estimator, similarity) of ``object_map_eval``.
 HEAD_CONFIG = (("bearing", "head"),)
 
@@ -104,24 +110,27 @@ def head_report(
         )
         rows.append(_map_row(house, "tour", "", score))
     if "retrieval" in measures:
-        similarities = {"head": matcher, "cosine": None}
         for px in GALLERY_PX:
             say(f"house {house}: retrieval, gallery {px} px")
+            # (similarity, block side [cells]): the head by cells, by blocks; the cosine.
+            readings = (("head", 1), ("head", BLOCK_CELLS[px]), ("cosine", 1))
             results = evaluate_retrievals(
                 scene,
                 matcher.backbone,
                 seed,
-                list(similarities.values()),
+                [matcher if sim == "head" else None for sim, _ in readings],
                 world,
                 control=True,
                 gallery_px=px,
+                pool=[pool for _, pool in readings],
             )
-            for similarity, res in zip(similarities, results):
+            for (similarity, pool), res in zip(readings, results):
                 rows.append(
                     {
                         "house": house,
                         "measure": "retrieval",
                         "similarity": similarity,
+                        "pool": pool,
                         "gallery_px": px,
                         "n": res.n_queries,
                         "top1": res.top1,
@@ -134,6 +143,13 @@ def head_report(
 
 def _f(x: Any, digits: int = 2) -> str:
     return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
+
+
+def _reading(row: dict[str, Any]) -> str:
+    if row["similarity"] != "head":
+        return "image"
+    k = row.get("pool", 1)
+    return "cells" if k == 1 else f"blocks of {k} x {k}"
 
 
 def markdown_tables(rows: Iterable[dict[str, Any]]) -> str:
@@ -160,12 +176,13 @@ def markdown_tables(rows: Iterable[dict[str, Any]]) -> str:
         if out:
             out.append("")
         out += [
-            "| house | similarity | gallery [px] | queries | top-1 | top-5 | top-1, object erased |",
-            "|---|---|---|---|---|---|---|",
+            "| house | similarity | read by | gallery [px] | queries | top-1 | top-5 "
+            "| top-1, object erased |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         out += [
-            f"| {r['house']} | {r['similarity']} | {r['gallery_px']} | {r['n']} | {_f(r['top1'], 3)} "
-            f"| {_f(r['top5'], 3)} | {_f(r['erased_top1'], 3)} |"
+            f"| {r['house']} | {r['similarity']} | {_reading(r)} | {r['gallery_px']} | {r['n']} "
+            f"| {_f(r['top1'], 3)} | {_f(r['top5'], 3)} | {_f(r['erased_top1'], 3)} |"
             for r in ret
         ]
     return "\n".join(out) + "\n"

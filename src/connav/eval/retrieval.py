@@ -86,18 +86,15 @@ def pooled_view_codes(matcher: CellMatcher, images: np.ndarray, pool: int) -> np
     """``(N, h − pool + 1, w − pool + 1, D)`` codes of every ``pool × pool`` block of the
     views' cells: the head on the block's mean features (and mean cell histograms)."""
     import torch
-    import torch.nn.functional as F
 
+    from connav.perception.cellhead import block_means
     from connav.perception.colour import cell_histograms
 
     fm = torch.as_tensor(matcher.backbone.feature_map(images))
     h, w = int(fm.shape[-2]), int(fm.shape[-1])
     _check_pool(pool, h, w, images.shape[-2], images.shape[-3])
-    colours = None
-    if matcher.head.config.colour_bins:
-        hist = torch.as_tensor(cell_histograms(images, h, w)).permute(0, 3, 1, 2)
-        colours = F.avg_pool2d(hist, pool, stride=1).permute(0, 2, 3, 1).numpy()
-    return matcher.head.cell_codes(F.avg_pool2d(fm, pool, stride=1), colours)
+    hist = cell_histograms(images, h, w) if matcher.head.config.colour_bins else None
+    return matcher.head.cell_codes(*block_means(fm, hist, pool))
 
 
 def _check_pool(pool: int, h: int, w: int, width_px: int, height_px: int) -> None:
@@ -156,10 +153,11 @@ def evaluate_retrievals(
     renderer: Renderer | None = None,
     control: bool = False,
     gallery_px: int | None = None,
-    pool: int = 1,
+    pool: int | Sequence[int] = 1,
 ) -> list[RetrievalResult]:
     """:func:`evaluate_retrieval` once per entry of ``matchers`` (None: the backbone's cosine)
-    on the same rendered queries, gallery and erased queries."""
+    on the same rendered queries, gallery and erased queries; ``pool``: one block size for
+    every head, or one per entry of ``matchers`` (the cosine's is ignored)."""
     cfg = config or WorldConfig()
     icfg = image_config or cfg.target_image
     renderer = renderer or Renderer(scene)
@@ -168,11 +166,16 @@ def evaluate_retrievals(
     gcfg = icfg
     if gallery_px is not None:
         gcfg = dataclasses.replace(icfg, width_px=gallery_px, height_px=gallery_px)
-    if pool != 1 and any(m is not None for m in matchers):
+    pools = [pool] * len(matchers) if isinstance(pool, int) else list(pool)
+    if len(pools) != len(matchers):
+        raise ConnavError(f"need one pool per similarity, got {len(pools)} for {len(matchers)}")
+    if any(p != 1 and m is not None for p, m in zip(pools, matchers)):
         # Refused before anything is rendered: the feature map of one blank close-up.
         blank = np.zeros((gcfg.height_px, gcfg.width_px, 3), np.uint8)
         h, w = backbone.feature_map(blank).shape[-2:]
-        _check_pool(pool, int(h), int(w), gcfg.width_px, gcfg.height_px)
+        for p, m in zip(pools, matchers):
+            if m is not None:
+                _check_pool(p, int(h), int(w), gcfg.width_px, gcfg.height_px)
     views, images = target_images(targets, nav, renderer, seed, icfg)
     keep, round_images = [], []
     for i, (obj, view) in enumerate(zip(targets, views)):
@@ -192,11 +195,11 @@ def evaluate_retrievals(
             [render_closeup(renderer, views[i], icfg, hide_object=True) for i in keep]
         )
     out = []
-    for matcher in matchers:
-        ranks = _ranks(matcher, backbone, images[keep], gallery, pool)
+    for matcher, p in zip(matchers, pools):
+        ranks = _ranks(matcher, backbone, images[keep], gallery, p)
         erased_top1 = erased_top5 = float("nan")
         if erased is not None:
-            erased_ranks = _ranks(matcher, backbone, erased, gallery, pool)
+            erased_ranks = _ranks(matcher, backbone, erased, gallery, p)
             erased_top1 = float(np.mean(erased_ranks == 0))
             erased_top5 = float(np.mean(erased_ranks < 5))
         out.append(

@@ -129,6 +129,7 @@ TEACHER_MAP_CONFIG = ObjectMapConfig(
 )
 #: The teacher's map for each shipped cell head (``SHIPPED_HEADS``): the first head's was 4.
 TEACHER_MAP_CONFIGS = {
+    "blocks": TEACHER_MAP_CONFIG,
     "closeups": TEACHER_MAP_CONFIG,
     "colour": TEACHER_MAP_CONFIG,
     "features": ObjectMapConfig(),

@@ -49,11 +49,14 @@ DEFAULT_HEAD_FILE = "cell_head_efficientnet_lite0.pt"
 DEFAULT_RECORD_FILE = "cell_head_efficientnet_lite0.json"
 #: The heads the package ships, by name: ``colour`` (the default), ``closeups`` (trained on
 #: close-ups of the targets as views beside the robot views: better retrieval, not better
-#: maps on the evaluated houses, ``docs/object_map.md``) and ``features``, the first head
-#: (features only), which the paper's preset keeps so that its published rows still hold.
+#: maps on the evaluated houses, ``docs/object_map.md``), ``blocks`` (the same close-ups
+#: learnt at blocks of cells: retrieval by blocks above both bars, a weaker own-map search
+#: on the validation houses) and ``features``, the first head (features only), which the
+#: paper's preset keeps so that its published rows still hold.
 SHIPPED_HEADS = {
     "colour": DEFAULT_HEAD_FILE,
     "closeups": "cell_head_efficientnet_lite0_closeups.pt",
+    "blocks": "cell_head_efficientnet_lite0_blocks.pt",
     "features": "cell_head_efficientnet_lite0_features.pt",
 }
 DEFAULT_HEAD = "colour"
@@ -81,6 +84,20 @@ def _tower(cfg: CellHeadConfig) -> nn.Sequential:
         nn.ReLU(),
         nn.Linear(cfg.hidden_dim, cfg.out_dim),
     )
+
+
+def block_means(
+    feature_maps: torch.Tensor, colours: np.ndarray | None, pool: int
+) -> tuple[torch.Tensor, np.ndarray | None]:
+    """The mean features ``(N, C, h', w')`` and mean cell histograms ``(N, h', w', bins)`` of
+    every block of ``pool × pool`` cells (stride one cell, ``h' = h - pool + 1``) of feature
+    maps ``(N, C, h, w)`` and their cells' histograms ``(N, h, w, bins)`` (or None): what the
+    head reads to score a block as it scores one cell. ``pool`` 1 returns them as they are."""
+    if pool == 1 or colours is None:
+        return (feature_maps if pool == 1 else F.avg_pool2d(feature_maps, pool, stride=1)), colours
+    hist = torch.as_tensor(colours).permute(0, 3, 1, 2)
+    pooled = F.avg_pool2d(hist, pool, stride=1).permute(0, 2, 3, 1).numpy()
+    return F.avg_pool2d(feature_maps, pool, stride=1), pooled
 
 
 class CellHead(nn.Module):
