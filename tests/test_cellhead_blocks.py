@@ -155,8 +155,16 @@ def test_closeup_pools_are_checked(sizes: tuple[int, ...], pools: tuple[int, ...
         CloseupSampleConfig(per_target=1, sizes=sizes, pools=pools)
 
 
-def test_a_block_larger_than_the_view_is_refused(backbone) -> None:  # type: ignore[no-untyped-def]
-    with pytest.raises(ConnavError, match="5 cells"):
+def test_a_block_larger_than_the_view_is_refused_before_rendering(  # type: ignore[no-untyped-def]
+    backbone, monkeypatch
+) -> None:
+    import connav.data.cellhead_data as data
+
+    def no_house(*args: object) -> None:
+        raise AssertionError("the house was built before the block size was checked")
+
+    monkeypatch.setattr(data, "_house", no_house)
+    with pytest.raises(ConnavError, match="5 cells a side does not fit a 128 px view's 4 x 4"):
         closeup_samples(
             1000, backbone, cfg=CloseupSampleConfig(per_target=1, sizes=(128,), pools=(5,))
         )

@@ -183,8 +183,6 @@ def _featurised(
     rgb = np.stack([v.rgb for v in views])
     fm = backbone.feature_map(rgb)
     h, w = int(fm.shape[-2]), int(fm.shape[-1])
-    if pool > min(h, w):
-        raise ConnavError(f"a block of {pool} cells a side does not fit a view's {h} x {w} cells")
     labels = np.stack([block_labels(v.object_id, target_ids, h, w, cfg, pool) for v in views])
     fm, colours = block_means(fm, cell_histograms(rgb, h, w), pool)
     assert colours is not None
@@ -204,6 +202,14 @@ def closeup_samples(
     world = config or WorldConfig()
     cfg = cfg or CloseupSampleConfig()
     lab = labels or SampleConfig()
+    pools = cfg.pools or (1,) * len(cfg.sizes)
+    for size, pool in zip(cfg.sizes, pools, strict=True):
+        # Refused before anything is rendered: the feature map of one blank view.
+        h, w = backbone.feature_map(np.zeros((size, size, 3), np.uint8)).shape[-2:]
+        if pool > min(int(h), int(w)):
+            raise ConnavError(
+                f"a block of {pool} cells a side does not fit a {size} px view's {h} x {w} cells"
+            )
     nav, renderer, targets, target_ids = _house(seed, world)
     icfg = world.target_image
     looks = []
@@ -217,7 +223,6 @@ def closeup_samples(
             )
             if other is not None:
                 looks.append(other)
-    pools = cfg.pools or (1,) * len(cfg.sizes)
     cells: dict[int, np.ndarray] = {}
     label_maps: dict[int, np.ndarray] = {}
     colours: dict[int, np.ndarray] = {}
