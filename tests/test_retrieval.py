@@ -112,5 +112,5 @@ def test_one_pool_per_similarity_or_one_for_all() -> None:
         evaluate_retrievals(scene, backbone, 0, [None], pool=[1, 2])
     matcher = CellMatcher(backbone, load_cell_head())
     # A block larger than the gallery's feature map is refused for the head, not the cosine.
-    with pytest.raises(ConnavError, match="pool must be"):
+    with pytest.raises(ConnavError, match=r"pool must be .* got 5"):
         evaluate_retrievals(scene, backbone, 0, [None, matcher], gallery_px=128, pool=[9, 5])
