@@ -164,7 +164,8 @@ def test_a_block_larger_than_the_view_is_refused_before_rendering(  # type: igno
         raise AssertionError("the house was built before the block size was checked")
 
     monkeypatch.setattr(data, "_house", no_house)
-    with pytest.raises(ConnavError, match="5 cells a side does not fit a 128 px view's 4 x 4"):
+    match = r"in \[1, 4\] cells \(a 128 x 128 px image's feature map is 4 x 4 cells\), got 5"
+    with pytest.raises(ConnavError, match=match):
         closeup_samples(
             1000, backbone, cfg=CloseupSampleConfig(per_target=1, sizes=(128,), pools=(5,))
         )

@@ -29,7 +29,7 @@ from connav.errors import ConnavError
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2
 from connav.perception.backbones import Backbone
-from connav.perception.cellhead import HouseSamples, block_means
+from connav.perception.cellhead import HouseSamples, block_means, check_pool
 from connav.perception.colour import block_edges, cell_histograms, centre_histograms
 from connav.world.houses import generate_house
 from connav.world.navgrid import NavGrid
@@ -206,10 +206,7 @@ def closeup_samples(
     for size, pool in zip(cfg.sizes, pools, strict=True):
         # Refused before anything is rendered: the feature map of one blank view.
         h, w = backbone.feature_map(np.zeros((size, size, 3), np.uint8)).shape[-2:]
-        if pool > min(int(h), int(w)):
-            raise ConnavError(
-                f"a block of {pool} cells a side does not fit a {size} px view's {h} x {w} cells"
-            )
+        check_pool(pool, int(h), int(w), size, size)
     nav, renderer, targets, target_ids = _house(seed, world)
     icfg = world.target_image
     looks = []

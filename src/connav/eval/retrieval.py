@@ -21,7 +21,7 @@ import numpy as np
 from connav.config import TargetImageConfig, WorldConfig
 from connav.errors import ConnavError
 from connav.perception.backbones import Backbone
-from connav.perception.cellhead import CellMatcher
+from connav.perception.cellhead import CellMatcher, block_means, check_pool
 from connav.world.navgrid import NavGrid
 from connav.world.render import Renderer
 from connav.world.scene import Scene
@@ -87,24 +87,13 @@ def pooled_view_codes(matcher: CellMatcher, images: np.ndarray, pool: int) -> np
     views' cells: the head on the block's mean features (and mean cell histograms)."""
     import torch
 
-    from connav.perception.cellhead import block_means
     from connav.perception.colour import cell_histograms
 
     fm = torch.as_tensor(matcher.backbone.feature_map(images))
     h, w = int(fm.shape[-2]), int(fm.shape[-1])
-    _check_pool(pool, h, w, images.shape[-2], images.shape[-3])
+    check_pool(pool, h, w, images.shape[-2], images.shape[-3])
     hist = cell_histograms(images, h, w) if matcher.head.config.colour_bins else None
     return matcher.head.cell_codes(*block_means(fm, hist, pool))
-
-
-def _check_pool(pool: int, h: int, w: int, width_px: int, height_px: int) -> None:
-    """Refuse a ``pool`` that is not a whole number of cells within an ``h × w`` feature map
-    (that of a ``width_px × height_px`` image), naming the bound."""
-    if isinstance(pool, bool) or not isinstance(pool, int) or not 1 <= pool <= min(h, w):
-        raise ConnavError(
-            f"pool must be an integer in [1, {min(h, w)}] cells (a {width_px} x {height_px} px "
-            f"image's feature map is {h} x {w} cells), got {pool!r}"
-        )
 
 
 def evaluate_retrieval(
@@ -175,7 +164,7 @@ def evaluate_retrievals(
         h, w = backbone.feature_map(blank).shape[-2:]
         for p, m in zip(pools, matchers):
             if m is not None:
-                _check_pool(p, int(h), int(w), gcfg.width_px, gcfg.height_px)
+                check_pool(p, int(h), int(w), gcfg.width_px, gcfg.height_px)
     views, images = target_images(targets, nav, renderer, seed, icfg)
     keep, round_images = [], []
     for i, (obj, view) in enumerate(zip(targets, views)):

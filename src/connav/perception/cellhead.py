@@ -86,6 +86,16 @@ def _tower(cfg: CellHeadConfig) -> nn.Sequential:
     )
 
 
+def check_pool(pool: int, h: int, w: int, width_px: int, height_px: int) -> None:
+    """Refuse a ``pool`` that is not a whole number of cells within an ``h × w`` feature map
+    (that of a ``width_px × height_px`` image), naming the bound."""
+    if isinstance(pool, bool) or not isinstance(pool, int) or not 1 <= pool <= min(h, w):
+        raise ConnavError(
+            f"pool must be an integer in [1, {min(h, w)}] cells (a {width_px} x {height_px} px "
+            f"image's feature map is {h} x {w} cells), got {pool!r}"
+        )
+
+
 def block_means(
     feature_maps: torch.Tensor, colours: np.ndarray | None, pool: int
 ) -> tuple[torch.Tensor, np.ndarray | None]:
