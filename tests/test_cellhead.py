@@ -168,7 +168,7 @@ def test_shipped_head_was_trained_on_other_houses() -> None:
     assert not seeds & VALIDATION_HOUSES, "the validation houses must stay unseen"
 
 
-@pytest.mark.parametrize("name", ["colour", "closeups", "blocks"])
+@pytest.mark.parametrize("name", ["colour", "closeups", "blocks", "ensemble"])
 def test_shipped_head_has_its_training_record_beside_it(name: str) -> None:
     from importlib import resources
 
@@ -181,12 +181,15 @@ def test_shipped_head_has_its_training_record_beside_it(name: str) -> None:
     assert not set(record["seeds"]) & (set(range(8)) | VALIDATION_HOUSES)
     assert record["seeds"] == head.meta["seeds"]
     assert record == head.meta["record"]  # the file and the weights tell the same story
-    assert record["head"] == dataclasses.asdict(head.config)
+    # Records written before heads could be stacked name no members: one.
+    assert {"members": 1, **record["head"]} == dataclasses.asdict(head.config)
     assert record["sample"]["variants"] >= 1 and record["train"]["steps"] >= 1
+    # The ensemble is three heads of the default recipe; the others are one head each.
+    assert record.get("members", 1) == head.config.members == (3 if name == "ensemble" else 1)
     # The close-ups heads say how many close-ups a target gave as views, and the blocks head
     # at which blocks of cells they were learnt; the colour head had none.
     closeups = record.get("closeups") or {}
-    assert closeups.get("per_target", 0) == (0 if name == "colour" else 2)
+    assert closeups.get("per_target", 0) == (0 if name in ("colour", "ensemble") else 2)
     assert tuple(closeups.get("pools") or ()) == ((2, 3) if name == "blocks" else ())
     val = record["validation"]
     assert val["house"] in VALIDATION_HOUSES and val["targets"] >= 20
@@ -226,6 +229,8 @@ def test_the_shipped_heads_by_name() -> None:
     assert load_cell_head(name="colour").config.colour_bins > 0
     assert load_cell_head(name="closeups").config.colour_bins > 0
     assert load_cell_head(name="blocks").config.colour_bins > 0
+    ensemble = load_cell_head(name="ensemble")
+    assert ensemble.config.colour_bins > 0 and ensemble.config.out_dim == 3 * 128
     first = load_cell_head(name="features")
     assert first.config.colour_bins == 0 and not set(first.meta["seeds"]) & set(range(8))
     with pytest.raises(ConnavError, match="unknown cell head"):

@@ -59,6 +59,7 @@ def test_head_commands_refuse_bad_arguments(tmp_path: Path) -> None:
     for bad, fragment in (("2,x", "whole numbers"), ("2", "one pool"), ("0,3", "one pool")):
         args = ("--closeups", "2", "--closeup-blocks", bad)
         assert_error(run("head", "train", "--out", out, *args), fragment)
+    assert_error(run("head", "train", "--out", out, "--members", "0"), "members")
     assert not list(tmp_path.iterdir())  # nothing rendered, nothing written
     assert_error(run("head", "eval", "--trajectory", "maze"), "unknown trajectory")
     assert_error(run("head", "eval", "--weights", tmp_path / "none.pt"), "not found")
@@ -146,13 +147,15 @@ def test_head_train_defaults_to_the_default_head_s_recipe(
 ) -> None:
     """Without options ``head train`` trains what the shipped default head was trained with
     (robot views only); ``--closeups 2`` the ``closeups`` head's recipe, and with
-    ``--closeup-blocks 2,3`` the ``blocks`` head's."""
+    ``--closeup-blocks 2,3`` the ``blocks`` head's; ``--members 3`` the ``ensemble``'s."""
     import connav.eval.head_training as head_training
 
     seen: list[object] = []
+    members: list[object] = []
 
     def fake(*args: object, **kwargs: object) -> dict[str, float]:
         seen.append(kwargs["closeups"])
+        members.append(kwargs["members"])
         return {"samples_s": 0.0, "training_s": 0.0}
 
     monkeypatch.setattr(head_training, "train_and_record", fake)
@@ -160,7 +163,9 @@ def test_head_train_defaults_to_the_default_head_s_recipe(
     assert_ok(run("head", "train", "--out", tmp_path / "h.pt", "--closeups", 2))
     blocks = ("--closeups", 2, "--closeup-blocks", "2,3")
     assert_ok(run("head", "train", "--out", tmp_path / "h.pt", *blocks))
-    assert seen[0] is None
+    assert_ok(run("head", "train", "--out", tmp_path / "h.pt", "--members", 3))
+    assert seen[0] is None and seen[3] is None
+    assert members == [1, 1, 1, 3]  # the ensemble: three heads of the default recipe
     assert getattr(seen[1], "per_target", None) == 2 and getattr(seen[1], "pools", None) == ()
     # The blocks head's recipe: the same close-ups, learnt at 2 x 2 (128 px) and 3 x 3 cells.
     assert getattr(seen[2], "per_target", None) == 2 and getattr(seen[2], "pools", None) == (2, 3)

@@ -107,6 +107,13 @@ def head_train(
     ] = "",
     steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 3000,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    members: Annotated[
+        int,
+        typer.Option(
+            help="Heads trained alike with the seeds SEED, SEED+1, ... and shipped as one "
+            "whose scores are their mean (1: one head; 3: the 'ensemble' head)."
+        ),
+    ] = 1,
     cache: Annotated[Path, typer.Option(help="Folder caching each house's features.")] = Path(
         "out/head_cache"
     ),
@@ -139,6 +146,7 @@ def head_train(
             validate=validate,
             progress=lambda m: typer.echo(m, err=True),
             closeups=CloseupSampleConfig(per_target=closeups, pools=blocks) if closeups else None,
+            members=members,
         )
     except (ConnavError, OSError) as exc:
         _fail(exc)

@@ -10,6 +10,7 @@ camera).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -31,6 +32,7 @@ from connav.perception.cellhead import (
     CellHeadConfig,
     CellMatcher,
     TrainConfig,
+    stack_cell_heads,
     train_cell_head,
 )
 from connav.world.houses import generate_house
@@ -86,9 +88,14 @@ def train_and_record(
     validate: bool = True,
     progress: Callable[[str], None] | None = None,
     closeups: CloseupSampleConfig | None = None,
+    members: int = 1,
 ) -> dict[str, Any]:
     """Render (cached), train, validate, and write the weights and their record together;
-    returns the record."""
+    returns the record. ``members`` > 1 trains that many heads alike, with the training
+    seeds ``train.seed``, ``train.seed + 1``, … and ships them stacked
+    (``stack_cell_heads``: their logits averaged)."""
+    if isinstance(members, bool) or not isinstance(members, int) or members < 1:
+        raise ConnavError(f"members must be an integer >= 1, got {members!r}")
     if out.suffix != ".pt":
         raise ConnavError(f"the weights file must end in .pt, got {out}")
     if {VALIDATION_HOUSE, RELIABILITY_HOUSE} & set(seeds):
@@ -108,7 +115,11 @@ def train_and_record(
         closeups=closeups,
     )
     t1 = time.perf_counter()
-    model: CellHead = train_cell_head(houses, train, head)
+    trained = [
+        train_cell_head(houses, dataclasses.replace(train, seed=train.seed + i), head)
+        for i in range(members)
+    ]
+    model: CellHead = trained[0] if members == 1 else stack_cell_heads(trained)
     t2 = time.perf_counter()
     model.meta["seeds"] = list(seeds)
     model.meta["views_per_house"] = sample.views
@@ -117,6 +128,7 @@ def train_and_record(
         "sample": asdict(sample),
         "closeups": None if closeups is None else asdict(closeups),
         "train": asdict(train),
+        "members": members,
         "head": asdict(model.config),
         "samples_s": round(t1 - t0, 1),
         "training_s": round(t2 - t1, 1),

@@ -132,6 +132,7 @@ TEACHER_MAP_CONFIGS = {
     "blocks": TEACHER_MAP_CONFIG,
     "closeups": TEACHER_MAP_CONFIG,
     "colour": TEACHER_MAP_CONFIG,
+    "ensemble": TEACHER_MAP_CONFIG,
     "features": ObjectMapConfig(),
 }
 

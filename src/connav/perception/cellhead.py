@@ -51,12 +51,15 @@ DEFAULT_RECORD_FILE = "cell_head_efficientnet_lite0.json"
 #: close-ups of the targets as views beside the robot views: better retrieval, not better
 #: maps on the evaluated houses, ``docs/object_map.md``), ``blocks`` (the same close-ups
 #: learnt at blocks of cells: retrieval by blocks above both bars, a weaker own-map search
-#: on the validation houses) and ``features``, the first head (features only), which the
-#: paper's preset keeps so that its published rows still hold.
+#: on the validation houses), ``ensemble`` (three heads of the default recipe, trained with
+#: three seeds and stacked: their logits averaged, ``stack_cell_heads``; its codes are three
+#: times as long) and ``features``, the first head (features only), which the paper's preset
+#: keeps so that its published rows still hold.
 SHIPPED_HEADS = {
     "colour": DEFAULT_HEAD_FILE,
     "closeups": "cell_head_efficientnet_lite0_closeups.pt",
     "blocks": "cell_head_efficientnet_lite0_blocks.pt",
+    "ensemble": "cell_head_efficientnet_lite0_ensemble.pt",
     "features": "cell_head_efficientnet_lite0_features.pt",
 }
 DEFAULT_HEAD = "colour"
@@ -76,6 +79,20 @@ class CellHeadConfig:
     backbone: str = "efficientnet_lite0"
     colour_bins: int = COLOUR_BINS  # 0: no colour input
     colour_scale: float = 16.0  # the histograms' weight against the features at the input
+    #: Heads stacked into one (:func:`stack_cell_heads`): ``hidden_dim`` and ``out_dim`` are
+    #: the members' sums, each member's part of a code is a unit vector of its own, and a
+    #: score is the mean of the members' logits.
+    members: int = 1
+
+    def __post_init__(self) -> None:
+        m = self.members
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ConnavError(f"a cell head's members must be an integer >= 1, got {m!r}")
+        if self.hidden_dim % m or self.out_dim % m:
+            raise ConnavError(
+                f"a head of {m} members needs hidden_dim and out_dim divisible by {m}, got "
+                f"{self.hidden_dim} and {self.out_dim}"
+            )
 
 
 def _tower(cfg: CellHeadConfig) -> nn.Sequential:
@@ -113,6 +130,8 @@ def block_means(
 class CellHead(nn.Module):
     """Two towers and a learned logit scale and bias (see the module docstring)."""
 
+    member_weights: torch.Tensor  # a buffer, only for a head of several members
+
     def __init__(self, config: CellHeadConfig | None = None) -> None:
         super().__init__()
         self.config = config or CellHeadConfig()
@@ -120,6 +139,11 @@ class CellHead(nn.Module):
         self.target = _tower(self.config)
         self.log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
         self.bias = nn.Parameter(torch.tensor(5.0))
+        if self.config.members > 1:
+            # Each member's unit code times sqrt(its scale / (members · scale)): the dot
+            # product times ``scale`` is then the mean of the members' scaled cosines.
+            m = self.config.members
+            self.register_buffer("member_weights", torch.full((m,), 1.0 / math.sqrt(m)))
         self.meta: dict[str, Any] = {}  # how it was trained, saved with the weights
 
     def _codes_of(
@@ -129,7 +153,12 @@ class CellHead(nn.Module):
         if self.config.colour_bins:
             assert colours is not None
             x = torch.cat([x, colours * self.config.colour_scale], dim=-1)
-        return F.normalize(tower(x), dim=-1)
+        y = tower(x)
+        m = self.config.members
+        if m == 1:
+            return F.normalize(y, dim=-1)
+        parts = F.normalize(y.unflatten(-1, (m, -1)), dim=-1)
+        return (parts * self.member_weights[:, None]).flatten(-2)
 
     def cell_codes(
         self, feature_maps: torch.Tensor | np.ndarray, colours: np.ndarray | None = None
@@ -263,6 +292,56 @@ def load_cell_head(path: str | Path | None = None, *, name: str = DEFAULT_HEAD) 
         raise ConnavError(f"cell head weights {path} do not fit the head: {exc}") from exc
     head.meta = dict(blob.get("meta", {}))
     return head.eval().requires_grad_(False)
+
+
+def stack_cell_heads(heads: Sequence[CellHead]) -> CellHead:
+    """One head whose scores are the mean of ``heads``' logits, cell for cell (an ensemble of
+    heads trained alike with different seeds: their mistakes differ, their mean errs less).
+
+    The members' towers sit side by side: the first layers stacked (they read the same
+    input), the second block-diagonal; each member's code part is its unit code times
+    ``sqrt(s_i / (M · s))``, with ``s`` the members' mean logit scale and the bias their
+    mean, so ``s · ⟨c, t⟩ − bias`` is the mean of ``s_i · ⟨c_i, t_i⟩ − b_i``. Codes stay unit
+    vectors, ``M`` times as long."""
+    if not heads:
+        raise ConnavError("stack_cell_heads needs at least one head")
+    first = heads[0].config
+    if first.members != 1:
+        raise ConnavError("stack_cell_heads stacks single heads, not stacked ones")
+    for h in heads[1:]:
+        if h.config != first:
+            raise ConnavError(
+                f"heads to stack must share one configuration: {asdict(first)} and "
+                f"{asdict(h.config)}"
+            )
+    m = len(heads)
+    cfg = CellHeadConfig(
+        **{
+            **asdict(first),
+            "hidden_dim": first.hidden_dim * m,
+            "out_dim": first.out_dim * m,
+            "members": m,
+        }
+    )
+    out = CellHead(cfg)
+    scales = torch.stack([h.log_scale.detach().exp() for h in heads])
+    hid, dim = first.hidden_dim, first.out_dim
+    with torch.no_grad():
+        for name in ("cell", "target"):
+            big = getattr(out, name)
+            big[2].weight.zero_()
+            for i, h in enumerate(heads):
+                small = getattr(h, name)
+                big[0].weight[i * hid : (i + 1) * hid] = small[0].weight
+                big[0].bias[i * hid : (i + 1) * hid] = small[0].bias
+                big[2].weight[i * dim : (i + 1) * dim, i * hid : (i + 1) * hid] = small[2].weight
+                big[2].bias[i * dim : (i + 1) * dim] = small[2].bias
+        out.log_scale.copy_(scales.mean().log())
+        out.bias.copy_(torch.stack([h.bias.detach() for h in heads]).mean())
+        if m > 1:
+            out.member_weights.copy_((scales / (m * scales.mean())).sqrt())
+    out.meta = {"members": [h.meta for h in heads]}
+    return out.eval().requires_grad_(False)
 
 
 # ---------------------------------------------------------------------------- training
