@@ -115,6 +115,34 @@ def test_bad_member_counts_are_refused(members: object) -> None:
         CellHeadConfig(members=members)  # type: ignore[arg-type]
 
 
-def test_dimensions_that_do_not_split_are_refused() -> None:
+def test_dimensions_that_do_not_split_are_refused(tmp_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ConnavError, match="divisible by 3"):
         CellHeadConfig(hidden_dim=256, out_dim=128, members=3)
+    # A file whose configuration says so is refused by name.
+    path = tmp_path / "odd.pt"
+    _random_head(0).save(path)
+    blob = torch.load(path, weights_only=True)
+    blob["config"]["members"] = 3
+    torch.save(blob, path)
+    with pytest.raises(ConnavError, match=r"odd\.pt do not fit the head: .*divisible by 3"):
+        load_cell_head(path)
+
+
+def test_training_takes_one_member_at_a_time() -> None:
+    houses = _synthetic_houses(np.random.default_rng(0))
+    hc = CellHeadConfig(in_dim=16, hidden_dim=32, out_dim=8, colour_bins=0, members=2)
+    with pytest.raises(ConnavError, match="train each member, then stack"):
+        train_cell_head(houses, TrainConfig(steps=1), hc)
+
+
+def test_train_and_record_refuses_bad_members_before_rendering(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from connav.data.cellhead_data import SampleConfig
+    from connav.eval.head_training import train_and_record
+
+    args = (tmp_path / "h.pt", [1000], SampleConfig(), TrainConfig(), tmp_path / "cache")
+    with pytest.raises(ConnavError, match="members must be an integer"):
+        train_and_record(*args, members=0)
+    stacked = CellHeadConfig(hidden_dim=512, out_dim=256, members=2)
+    with pytest.raises(ConnavError, match="one member"):
+        train_and_record(*args, head=stacked, members=2)
+    assert not list(tmp_path.iterdir())  # nothing rendered, nothing written

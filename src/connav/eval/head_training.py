@@ -96,6 +96,8 @@ def train_and_record(
     (``stack_cell_heads``: their logits averaged)."""
     if isinstance(members, bool) or not isinstance(members, int) or members < 1:
         raise ConnavError(f"members must be an integer >= 1, got {members!r}")
+    if head is not None and head.members != 1:
+        raise ConnavError("give the configuration of one member; members stacks them")
     if out.suffix != ".pt":
         raise ConnavError(f"the weights file must end in .pt, got {out}")
     if {VALIDATION_HOUSE, RELIABILITY_HOUSE} & set(seeds):

@@ -18,6 +18,9 @@ ImageNet features are trained to ignore colour, and look-alikes in a house diffe
 it (a magenta chair, a navy chair): the histograms enter each tower's first layer times
 ``colour_scale`` (``colour_bins`` 0: features only, the first shipped head's design).
 
+Heads of one configuration trained with different seeds can be stacked into one
+(:func:`stack_cell_heads`): its score is the mean of theirs.
+
 Training (:func:`train_cell_head`) uses only renders of houses of *other* seeds than those
 evaluated (see ``connav.data.cellhead_data`` and ``connav head train``); the backbone stays
 frozen, so features are computed once and cached. The weights the package ships are loaded
@@ -288,7 +291,7 @@ def load_cell_head(path: str | Path | None = None, *, name: str = DEFAULT_HEAD) 
         config = {"colour_bins": 0, **blob["config"]}
         head = CellHead(CellHeadConfig(**config))
         head.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()}, strict=True)
-    except (TypeError, KeyError, RuntimeError) as exc:
+    except (TypeError, KeyError, RuntimeError, ConnavError) as exc:
         raise ConnavError(f"cell head weights {path} do not fit the head: {exc}") from exc
     head.meta = dict(blob.get("meta", {}))
     return head.eval().requires_grad_(False)
@@ -386,6 +389,8 @@ def train_cell_head(
     cfg = config or TrainConfig()
     if not houses:
         raise ConnavError("train_cell_head needs at least one house of samples")
+    if head_config is not None and head_config.members != 1:
+        raise ConnavError("train_cell_head trains one head: train each member, then stack them")
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(int(rng.integers(2**31)))
     head = CellHead(head_config)
