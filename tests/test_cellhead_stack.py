@@ -80,7 +80,7 @@ def test_a_stack_saves_and_loads(tmp_path) -> None:  # type: ignore[no-untyped-d
     np.testing.assert_allclose(_scores(back, *x), _scores(stacked, *x), atol=2e-2)
 
 
-def test_trained_members_stack_into_a_better_or_equal_ranker() -> None:
+def test_trained_members_stack_into_their_mean_and_still_rank() -> None:
     houses = _synthetic_houses(np.random.default_rng(0))
     hc = CellHeadConfig(in_dim=16, hidden_dim=32, out_dim=8, backbone="synthetic", colour_bins=0)
     members = [
