@@ -433,6 +433,35 @@ def test_the_students_anchor_is_the_best_unswept_teacher_cell() -> None:
     assert SearchStudent._anchor(fake) is None  # type: ignore[arg-type]
 
 
+def test_the_students_anchor_takes_the_best_hypothesis_of_equal_peaks() -> None:
+    """Five copies of one capped peak tie; the anchor is the top hypothesis's peak, as the
+    primary channel ranks them, not whichever copy's peak comes first in row order (the
+    second copy's here, row 5 against row 30)."""
+    import types
+
+    from connav.agent import AgentConfig
+    from connav.search_student import RANK_DISCOUNT, SearchStudent, ranked_copies
+
+    first = np.full(GRID.shape, 0.5, dtype=np.float32)
+    second = np.full(GRID.shape, 0.5, dtype=np.float32)
+    first[30, 20] = 1.0  # (2.0, 3.0): the top hypothesis's peak
+    second[5, 70] = 1.0  # (7.0, 0.5): the same value, earlier in row order
+    fake = types.SimpleNamespace(
+        config=AgentConfig(),
+        teacher_aligned=[first, second],
+        coverage=types.SimpleNamespace(swept=np.zeros(GRID.shape, dtype=bool)),
+        grid=GRID,
+    )
+    assert SearchStudent._anchor(fake) == pytest.approx((2.0, 3.0))  # type: ignore[arg-type]
+    fake.teacher_aligned = [second, first]
+    assert SearchStudent._anchor(fake) == pytest.approx((7.0, 0.5))  # type: ignore[arg-type]
+    # The discount: rank k's copy times 1 - k / 1000, the top copy untouched.
+    ranked = ranked_copies([first, second, second])
+    assert ranked[0] is not first and np.array_equal(ranked[0], first)
+    assert ranked[2][5, 70] == pytest.approx(1.0 - 2 * RANK_DISCOUNT)
+    assert RANK_DISCOUNT == 1e-3
+
+
 def _wall_with_a_door() -> dict[str, np.ndarray]:
     """The room split along y = 2.0 (row 20) by a wall from its west end to x = 8.9: the one
     way between the halves is the 1 m door at its east end (x 9.0-9.8). The robot's half

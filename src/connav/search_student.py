@@ -61,6 +61,13 @@ _FACING = {(1, 0): 0.0, (0, 1): math.pi / 2, (-1, 0): math.pi, (0, -1): -math.pi
 _MOVE_NAMES = {xy: name for name, xy in MOVES.items()}
 
 
+def ranked_copies(aligned: list[np.ndarray]) -> list[np.ndarray]:
+    """The aligned copies of the teacher's map, each discounted by ``RANK_DISCOUNT`` per rank
+    of its hypothesis: in the paper's max over them, equal peaks of five copies go to the
+    localiser's better hypotheses first, and a clearly higher cell still wins."""
+    return [a * np.float32(1.0 - RANK_DISCOUNT * k) for k, a in enumerate(aligned)]
+
+
 class SearchStudent(Student):
     """The default student (see the module docstring)."""
 
@@ -129,13 +136,7 @@ class SearchStudent(Student):
         # arrival views wait until a few are pending.
         if len(self._pending) >= self.config.search.cnn_batch or self.object_map.n_views == 0:
             self.flush_views()
-        # The paper's max over the aligned copies, each discounted by RANK_DISCOUNT per rank
-        # of its hypothesis: equal peaks of five copies go to the localiser's better
-        # hypotheses first, and a clearly higher cell still wins.
-        ranked = [
-            a * np.float32(1.0 - RANK_DISCOUNT * k) for k, a in enumerate(self.teacher_aligned)
-        ]
-        p, _ = merge_channels(self.object_map.probability(), ranked)
+        p, _ = merge_channels(self.object_map.probability(), ranked_copies(self.teacher_aligned))
         return p
 
     def secondary(self) -> np.ndarray:
@@ -169,7 +170,9 @@ class SearchStudent(Student):
         cfg = self.config.search
         if cfg.anchor == "start" or not self.teacher_aligned:
             return None
-        teacher = np.max(np.stack(self.teacher_aligned), axis=0)
+        # Ranked as the primary channel is: the copies' equal peaks go to the best hypothesis
+        # (a plain max picks whichever copy's plateau comes first in row order).
+        teacher = np.max(np.stack(ranked_copies(self.teacher_aligned)), axis=0)
         open_ = np.where(self.coverage.swept, np.float32(0.0), teacher)
         k = int(np.argmax(open_))
         if not open_.reshape(-1)[k] > cfg.prior + 1e-6:
