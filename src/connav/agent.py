@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from connav.config import WorldConfig
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.geometry import SE2, GridSpec, disk_cells
 from connav.mapping.codec import SparseMap
 from connav.mapping.memo import DepthMemo
@@ -105,7 +105,7 @@ class LocalizeConfig:
     def __post_init__(self) -> None:
         for name in ("views", "subgoal_views", "confirm_tries"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_int(v) or v < 1:
                 raise ConnavError(f"LocalizeConfig.{name} must be an integer >= 1, got {v!r}")
         for name in ("skip_novel_m", "again_after_m", "confirm_within_m"):
             v = getattr(self, name)

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 import yaml
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int, is_number
 
 
 @dataclass(frozen=True)
@@ -138,11 +138,11 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConnavError(f"config field '{where}' must be true or false, got {value!r}")
         return value
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if not is_int(value):
             raise ConnavError(f"config field '{where}' must be an integer, got {value!r}")
         return value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if not is_number(value):
             raise ConnavError(f"config field '{where}' must be a number, got {value!r}")
         try:
             f = float(value)

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from connav.config import WorldConfig
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2
 from connav.perception.backbones import Backbone
@@ -73,8 +73,7 @@ class CloseupSampleConfig:
 
     def __post_init__(self) -> None:
         if self.pools and (
-            len(self.pools) != len(self.sizes)
-            or any(isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in self.pools)
+            len(self.pools) != len(self.sizes) or any(not is_int(p) or p < 1 for p in self.pools)
         ):
             raise ConnavError(
                 f"close-ups need one pool (a whole number of cells, at least 1) per size "

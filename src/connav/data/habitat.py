@@ -37,7 +37,7 @@ import numpy as np
 
 from connav.config import WorldConfig
 from connav.data.episodes import SCENARIOS, make_episode
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int, is_number
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2
 from connav.world.navgrid import NavGrid
@@ -195,7 +195,7 @@ def _jsonable(v: Any) -> bool:
 
 
 def _finite(v: Any, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+    if not is_number(v) or not math.isfinite(v):
         raise ConnavError(f"{where}: must hold finite numbers, got {_short(v)}")
     return float(v)
 
@@ -297,7 +297,7 @@ def parse_dataset(data: Any, where: str) -> list[DatasetEpisode]:
         x, y, _ = from_habitat_position(_vector(ep["start_position"], 3, f"{at}.start_position"))
         yaw = habitat_quaternion_to_yaw(ep["start_rotation"], f"{at}.start_rotation")
         image_id = ep.get("goal_image_id", 0)
-        if isinstance(image_id, bool) or not isinstance(image_id, int) or image_id < 0:
+        if not is_int(image_id) or image_id < 0:
             raise ConnavError(
                 f"{at}.goal_image_id: must be an integer >= 0, got {_short(image_id)}"
             )
@@ -331,7 +331,7 @@ def parse_dataset(data: Any, where: str) -> list[DatasetEpisode]:
                 f"(known: {', '.join(SCENARIOS)})"
             )
         seed = ours.get("seed", i)
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        if not is_int(seed) or seed < 0:
             raise ConnavError(f"{at}.info.connav.seed: must be an integer >= 0, got {_short(seed)}")
         start = SE2(x, y, yaw)
         if "student_start" in ours:

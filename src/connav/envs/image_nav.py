@@ -20,7 +20,7 @@ from gymnasium import spaces
 
 from connav.config import WorldConfig
 from connav.data.episodes import SCENARIOS, Episode, make_episode
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.eval.metrics import episode_metrics
 from connav.world.scene import Scene
 from connav.world.sim import ACTIONS, IndoorSim, Observation
@@ -94,7 +94,7 @@ def check_scenario(where: str, scenario: object) -> str:
 def check_target(where: str, target: object) -> int | None:
     if target is None:
         return None
-    if isinstance(target, bool) or not isinstance(target, int | np.integer):
+    if not is_int(target, numpy=True):
         raise ConnavError(f"{where}: a target id must be an integer, got {target!r}")
     return int(target)
 
@@ -180,7 +180,7 @@ class ImageNavEnv(gymnasium.Env[dict[str, Any], np.int64]):
         self._scene_spec = check_scene_spec("argument 'scene'", scene)
         self._target = check_target("argument 'target'", target)
         self._scenario = check_scenario("argument 'scenario'", scenario)
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        if not is_int(max_steps) or max_steps < 1:
             raise ConnavError(f"argument 'max_steps': must be an integer >= 1, got {max_steps!r}")
         for name, value in (("step_reward", step_reward), ("success_reward", success_reward)):
             if not math.isfinite(float(value)):

@@ -19,7 +19,7 @@ from connav.agent import AgentConfig, EpisodeTrace, Student
 from connav.config import WorldConfig
 from connav.data.episodes import SCENARIOS, Episode, make_episode
 from connav.data.history import History, record_history
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.eval.metrics import EpisodeMetrics, episode_metrics
 from connav.geometry import SE2, GridSpec
 from connav.mapping.memo import DepthMemo
@@ -75,7 +75,7 @@ class TransferConfig:
 
     def __post_init__(self) -> None:
         parse_answer_form(self.answer_form)  # refuses an unknown form, naming the known
-        if isinstance(self.teachers, bool) or not isinstance(self.teachers, int):
+        if not is_int(self.teachers):
             raise ConnavError(f"teachers must be an integer, got {self.teachers!r}")
         if not 1 <= self.teachers <= MAX_TEACHERS:
             raise ConnavError(f"teachers must be in 1..{MAX_TEACHERS}, got {self.teachers}")
@@ -85,7 +85,7 @@ class TransferConfig:
             )
         if not (self.auction_deadline_s > 0 and np.isfinite(self.auction_deadline_s)):
             raise ConnavError(f"auction_deadline_s must be > 0, got {self.auction_deadline_s}")
-        if isinstance(self.hypotheses, bool) or not isinstance(self.hypotheses, int):
+        if not is_int(self.hypotheses):
             raise ConnavError(f"hypotheses must be an integer >= 1, got {self.hypotheses!r}")
         if self.hypotheses < 1:
             raise ConnavError(f"hypotheses must be >= 1, got {self.hypotheses}")

@@ -22,7 +22,7 @@ from typing import Any
 from connav.config import WorldConfig
 from connav.data.cellhead_data import CloseupSampleConfig, SampleConfig, cached_house_samples
 from connav.data.episodes import SCENARIOS
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.eval.calibration import reliability, score_pairs
 from connav.eval.object_map_eval import evaluate_object_maps
 from connav.mapping.object_map import TEACHER_MAP_CONFIG
@@ -94,7 +94,7 @@ def train_and_record(
     returns the record. ``members`` > 1 trains that many heads alike, with the training
     seeds ``train.seed``, ``train.seed + 1``, … and ships them stacked
     (``stack_cell_heads``: their logits averaged)."""
-    if isinstance(members, bool) or not isinstance(members, int) or members < 1:
+    if not is_int(members) or members < 1:
         raise ConnavError(f"members must be an integer >= 1, got {members!r}")
     if head is not None and head.members != 1:
         raise ConnavError("give the configuration of one member; members stacks them")

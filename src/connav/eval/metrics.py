@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from connav.errors import is_int
 from connav.world.navgrid import NavGrid
 
 _CONNECTIVITIES = ("4", "any")
@@ -171,7 +172,7 @@ def episode_metrics(
     """
     p = _check_positions(positions_xy, min_len=1)
     goals = _check_goal_cells(nav, goal_cells_rc)
-    if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
+    if not is_int(steps, numpy=True) or steps < 0:
         raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
     field4 = nav.distance_field_cells(goals, "4")
     field_any = nav.distance_field_cells(goals, "any")

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import zstandard
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int, is_number
 from connav.geometry import GridSpec
 
 MAX_CELLS = 4_000_000  # a 200 m × 200 m map at 0.1 m
@@ -101,12 +101,12 @@ def _grid_of(raw: Any) -> GridSpec:
         raise CodecError("map grid must be [origin_x_m, origin_y_m, resolution_m, rows, cols]")
     ox, oy, res, rows, cols = raw
     for name, v in (("origin_x_m", ox), ("origin_y_m", oy), ("resolution_m", res)):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        if not is_number(v) or not math.isfinite(v):
             raise CodecError(f"map grid {name} must be a finite number, got {v!r}")
     if not 0 < res <= 100:
         raise CodecError(f"map grid resolution_m must be in (0, 100], got {res}")
     for name, v in (("rows", rows), ("cols", cols)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        if not is_int(v) or v < 1:
             raise CodecError(f"map grid {name} must be a positive integer, got {v!r}")
     if rows * cols > MAX_CELLS:
         raise CodecError(f"map grid of {rows}×{cols} cells exceeds {MAX_CELLS}")
@@ -122,7 +122,7 @@ def decode_map(d: Any) -> SparseMap:
         raise CodecError(f"map lacks {', '.join(sorted(missing))}")
     grid = _grid_of(d["grid"])
     n, width, blob = d["n"], d["w"], d["z"]
-    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_SENT:
+    if not is_int(n) or not 0 <= n <= MAX_SENT:
         raise CodecError(f"map cell count n must be an integer in 0..{MAX_SENT}, got {n!r}")
     if width not in _WIDTHS or isinstance(width, bool):
         raise CodecError(f"map index width w must be 1, 2 or 4, got {width!r}")

@@ -42,6 +42,7 @@ import numpy as np
 from scipy.special import expit
 
 from connav.config import CameraConfig
+from connav.errors import is_number
 from connav.fileio import atomic_write_many
 from connav.geometry import SE2, GridSpec, disk_cells
 from connav.mapping.memo import DepthMemo
@@ -87,7 +88,7 @@ class OccupancyConfig:
             "ray_sample_cells",
         ):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            if not is_number(value):
                 raise ValueError(f"OccupancyConfig.{name} must be a number, got {value!r}")
             if not math.isfinite(value):
                 raise ValueError(f"OccupancyConfig.{name} must be finite, got {value!r}")

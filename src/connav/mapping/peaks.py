@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from connav.errors import is_int
 from connav.geometry import GridSpec
 
 _TOL_M = 1e-9  # cell centres exactly ``min_separation_m`` apart count as separated
@@ -32,7 +33,7 @@ def find_peaks(
     p = np.asarray(prob, dtype=np.float32)
     if p.shape != grid.shape:
         raise ValueError(f"probabilities {p.shape} do not match the grid {grid.shape}")
-    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+    if not is_int(k, numpy=True) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
     if not (math.isfinite(min_separation_m) and min_separation_m >= 0):
         raise ValueError(f"min_separation_m must be finite and >= 0, got {min_separation_m!r}")

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.perception.lite0_forward import lite0_features
 from connav.perception.state_dicts import checked_state_dict, load_weights_file
 from connav.registry import Registry
@@ -432,5 +432,5 @@ class VGG16(Backbone):
 
 def _check_int(what: str, value: object, minimum: int) -> None:
     """ValueError unless ``value`` is an int (not bool) ``>= minimum``."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+    if not is_int(value, numpy=True) or value < minimum:
         raise ValueError(f"{what} must be an integer >= {minimum}, got {value!r}")

@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.perception.blobs import load_blob, save_blob
 from connav.perception.colour import COLOUR_BINS, cell_histograms, centre_histograms
 
@@ -89,7 +89,7 @@ class CellHeadConfig:
 
     def __post_init__(self) -> None:
         m = self.members
-        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+        if not is_int(m) or m < 1:
             raise ConnavError(f"a cell head's members must be an integer >= 1, got {m!r}")
         if self.hidden_dim % m or self.out_dim % m:
             raise ConnavError(
@@ -109,7 +109,7 @@ def _tower(cfg: CellHeadConfig) -> nn.Sequential:
 def check_pool(pool: int, h: int, w: int, width_px: int, height_px: int) -> None:
     """Refuse a ``pool`` that is not a whole number of cells within an ``h × w`` feature map
     (that of a ``width_px × height_px`` image), naming the bound."""
-    if isinstance(pool, bool) or not isinstance(pool, int) or not 1 <= pool <= min(h, w):
+    if not is_int(pool) or not 1 <= pool <= min(h, w):
         raise ConnavError(
             f"pool must be an integer in [1, {min(h, w)}] cells (a {width_px} x {height_px} px "
             f"image's feature map is {h} x {w} cells), got {pool!r}"

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.perception.backbones import Backbone, make_backbone
 from connav.perception.blobs import load_blob, save_blob
 
@@ -57,7 +57,7 @@ class PlaceNetConfig:
     def __post_init__(self) -> None:
         for name in ("input_px", "hidden_dim", "epochs", "batch_size"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_int(v) or v < 1:
                 raise ConnavError(f"PlaceNetConfig.{name} must be an int >= 1, got {v!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ConnavError(f"PlaceNetConfig.dropout must be in [0, 1), got {self.dropout!r}")

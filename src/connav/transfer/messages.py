@@ -39,7 +39,7 @@ from typing import Any
 import cbor2
 import numpy as np
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int, is_number
 from connav.mapping.codec import MAX_CELLS, CodecError, SparseMap, decode_map, encode_map
 
 VERSION = 2  # the newest version this side speaks
@@ -248,7 +248,7 @@ def encode(msg: Message) -> bytes:
 
 def _int(d: dict[str, Any], key: str, lo: int, hi: int) -> int:
     v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+    if not is_int(v) or not lo <= v <= hi:
         raise MessageError(f"field {key!r} must be an integer in {lo}..{hi}, got {v!r}")
     return v
 
@@ -273,7 +273,7 @@ def _code(d: dict[str, Any]) -> np.ndarray:
 
 def _number(d: dict[str, Any], key: str) -> float:
     v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+    if not is_number(v) or not math.isfinite(v):
         raise MessageError(f"field {key!r} must be a finite number, got {v!r}")
     return float(v)
 
@@ -342,7 +342,7 @@ def decode(data: bytes) -> Message:
     if not isinstance(d, dict):
         raise MessageError(f"a message must be a CBOR map, got {type(d).__name__}")
     v = d.get("v")
-    if isinstance(v, bool) or not isinstance(v, int) or v not in VERSIONS:
+    if not is_int(v) or v not in VERSIONS:
         raise MessageError(
             f"unsupported version {v!r} (this side speaks {' and '.join(map(str, VERSIONS))})"
         )

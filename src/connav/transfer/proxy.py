@@ -32,7 +32,7 @@ import numpy as np
 from scipy.special import expit
 
 from connav.data.history import History
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.fileio import atomic_write_many
 from connav.geometry import GridSpec
 from connav.mapping.codec import MAX_SENT, SparseMap, sparsify
@@ -308,9 +308,9 @@ class StudentProxy:
             whole, covered = self.answers.dense_probability(unit)
             return sparsify(whole, grid, MAX_SENT, 0.0, covered)
         prob = self.answers.probabilities(unit[None])[0]
-        if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 1 <= k <= MAX_PEAKS:
+        if not is_int(k, numpy=True) or not 1 <= k <= MAX_PEAKS:
             raise MessageError(f"the form 'peaks' needs k in 1..{MAX_PEAKS}, got {k!r}")
-        cells = np.sort(find_peaks(prob, grid, k, PEAK_SEPARATION_M))
+        cells = np.sort(find_peaks(prob, grid, int(k), PEAK_SEPARATION_M))
         return SparseMap(grid, cells, np.clip(prob.ravel()[cells], 0.0, 1.0))
 
     def bid(

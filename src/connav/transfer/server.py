@@ -23,7 +23,7 @@ from typing import Any
 import cbor2
 import zmq
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.transfer.keys import ServerKeys, parse_endpoint
 from connav.transfer.messages import MAX_MESSAGE_BYTES, ErrorReply, encode
 from connav.transfer.workers import Handler, _Done, _Job, _OneBlasThread, _peek, _Pool, _Scheduler
@@ -83,7 +83,7 @@ def check_pool_options(
         ("peer_in_flight", peer_in_flight),
         ("--batch", batch),
     ):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if not is_int(value) or value < 1:
             raise ConnavError(f"{name} must be an integer >= 1, got {value!r}")
 
 

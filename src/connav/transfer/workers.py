@@ -21,6 +21,7 @@ from typing import Protocol
 import cbor2
 import threadpoolctl
 
+from connav.errors import is_int
 from connav.transfer.messages import KINDS
 
 
@@ -42,7 +43,7 @@ def _peek(data: bytes) -> tuple[str, int]:
         return "invalid", 0
     kind = d.get("kind")
     rid = d.get("id")
-    if isinstance(rid, bool) or not isinstance(rid, int) or not 0 <= rid < 2**63:
+    if not is_int(rid) or not 0 <= rid < 2**63:
         rid = 0
     return (str(kind) if kind in KINDS else "invalid"), rid
 

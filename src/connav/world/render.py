@@ -19,6 +19,7 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 from connav.config import CameraConfig
+from connav.errors import is_int
 from connav.geometry import SE2, GridSpec
 from connav.world.scene import Scene
 
@@ -275,7 +276,7 @@ class Renderer:
         colours, cast only through every ``stride``-th row and column of pixels (from the
         first); the other pixels are NaN (not measured). A consumer that reads only those
         pixels (the obstacle map) gets the full render's values for ~1/stride² of the rays."""
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        if not is_int(stride) or stride < 1:
             raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
         w, h = camera.width_px, camera.height_px
         key = (w, h, float(camera.hfov_deg), stride)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.fileio import atomic_write_many
 
 SCENE_FORMAT_VERSION = 1
@@ -70,7 +70,7 @@ class SceneObject:
     @staticmethod
     def from_json(d: dict[str, Any], where: str) -> SceneObject:
         for key in ("id",):
-            if isinstance(d.get(key), bool) or not isinstance(d.get(key), int):
+            if not is_int(d.get(key)):
                 raise ConnavError(f"{where}: object id must be an integer, got {d.get(key)!r}")
         for flag in ("is_target", "detectable"):
             if not isinstance(d.get(flag, True), bool):

@@ -30,7 +30,7 @@ import yaml
 from connav.agent import AgentConfig
 from connav.config import from_dict, load_yaml_mapping, to_dict
 from connav.data.episodes import SCENARIOS
-from connav.errors import ConnavError
+from connav.errors import ConnavError, is_int
 from connav.eval.episode import LOCALIZERS, MAX_TEACHERS, METHODS, TEACHER_CHOICES
 from connav.transfer.localizers import ANCHORS
 from connav.transfer.network import DEFAULT_RETRIES, DEFAULT_TIMEOUT_S, RemoteTeacher
@@ -118,7 +118,7 @@ def _coerce_targets(value: Any) -> int | tuple[int, ...] | str:
         return value
     if isinstance(value, list | tuple):
         for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, int):
+            if not is_int(v):
                 raise ConnavError(f"config field 'targets[{i}]' must be an integer, got {v!r}")
         return tuple(value)
     raise field_error("targets", f"must be 'all', a count or a list of ids, got {value!r}")
